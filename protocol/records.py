@@ -1,0 +1,190 @@
+"""The result record a worker sends after each episode (paper §3.2, Algorithm 2).
+
+A worker transmits R(α), ε, T and u: the return of the perturbed policy α = θ_u + σε, the
+perturbation, the episode length and the update whose θ was perturbed. ε is sent as the offset of
+its slice in the shared noise table (:mod:`dfd.protocol.noise`), and the sign of that *seed* selects
++ε or −ε, so ES's antithetic pairs θ_u ± σε (paper §2.2, appendix A.2) need no extra field:
+
+====================  ==========================================
+seed                  perturbation evaluated
+====================  ==========================================
+``k >= 0``            θ_u + σ ε_k, ε_k = table[k : k + d]
+``-(k + 1) < 0``      θ_u − σ ε_k
+``None`` (nil)        θ_u itself: an evaluation episode
+====================  ==========================================
+
+Wire form: a msgpack array of exactly four values ``[reward, seed, length, update]``. The reward is
+packed as a float32 when float32 holds it exactly and as a float64 otherwise (lossless either way);
+ints use msgpack's smallest encoding, so a typical record (float64 reward, seed < 2**32, length and
+update < 2**16) is 21 bytes. A batch is a msgpack array of such 4-arrays, for a worker that finishes
+several episodes at once.
+
+Decoding is strict and raises only :class:`ProtocolError`: the reward must be a finite number (an
+int is accepted, a bool is not), the seed an int64 or nil, the length an int >= 1, the update an
+int >= 0, with no trailing bytes and within the size limits below.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+
+from dfd.protocol.errors import (
+    INT64_MAX,
+    INT64_MIN,
+    ProtocolError,
+    require_bytes,
+    require_float,
+    require_int,
+    unpack_strict,
+)
+
+__all__ = [
+    "MAX_BATCH_BYTES",
+    "MAX_BATCH_RECORDS",
+    "MAX_RECORD_BYTES",
+    "Result",
+    "decode_result",
+    "decode_results",
+    "encode_result",
+    "encode_results",
+    "signed_seed",
+    "split_seed",
+]
+
+MAX_RECORD_BYTES = 64
+"""Largest accepted single record. The largest valid record, every field at 9 bytes under a 5-byte
+array header, is 41 bytes."""
+
+MAX_BATCH_RECORDS = 4096
+"""Most records in one batch message."""
+
+MAX_BATCH_BYTES = MAX_BATCH_RECORDS * MAX_RECORD_BYTES
+"""Largest accepted batch message (256 KiB)."""
+
+_F32 = struct.Struct(">f")
+_F64 = struct.Struct(">d")
+_NIL = b"\xc0"
+_FIXARRAY4 = b"\x94"
+
+
+@dataclass(frozen=True, slots=True)
+class Result:
+    """One episode's outcome; constructing an invalid one raises :class:`ProtocolError`."""
+
+    reward: float
+    """R(α), the episode's undiscounted return; finite."""
+    seed: int | None
+    """Signed noise seed (see :func:`signed_seed`); None for an evaluation episode on θ_u."""
+    length: int
+    """T >= 1, the number of environment steps in the episode."""
+    update: int
+    """u >= 0, the update whose θ was perturbed (or evaluated)."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "reward", require_float(self.reward, "reward"))
+        if self.seed is not None:
+            object.__setattr__(self, "seed", require_int(self.seed, "seed", INT64_MIN, INT64_MAX))
+        object.__setattr__(self, "length", require_int(self.length, "length", 1, INT64_MAX))
+        object.__setattr__(self, "update", require_int(self.update, "update", 0, INT64_MAX))
+
+    @property
+    def is_eval(self) -> bool:
+        """True for an evaluation episode of θ_u itself (no perturbation)."""
+        return self.seed is None
+
+
+def signed_seed(offset: int, sign: int) -> int:
+    """The seed of ``sign * ε`` at noise-table ``offset``: +1 -> offset, -1 -> -(offset + 1)."""
+    offset = require_int(offset, "noise offset", 0, INT64_MAX)
+    if isinstance(sign, bool) or sign not in (1, -1):
+        raise ProtocolError(f"sign must be +1 or -1, got {sign!r}")
+    return offset if sign == 1 else -(offset + 1)
+
+
+def split_seed(seed: int) -> tuple[int, int]:
+    """Inverse of :func:`signed_seed`: ``(offset, sign)``."""
+    seed = require_int(seed, "seed", INT64_MIN, INT64_MAX)
+    if seed >= 0:
+        return seed, 1
+    return -seed - 1, -1
+
+
+def _pack_reward(reward: float) -> bytes:
+    try:
+        packed = _F32.pack(reward)
+    except OverflowError:  # outside float32's range
+        packed = b""
+    if packed and _F32.unpack(packed)[0] == reward:
+        return b"\xca" + packed
+    return b"\xcb" + _F64.pack(reward)
+
+
+def _pack_record(r: Result) -> bytes:
+    if not isinstance(r, Result):
+        raise ProtocolError(f"expected a Result, got {type(r).__name__}")
+    seed = _NIL if r.seed is None else msgpack.packb(r.seed)
+    return (
+        _FIXARRAY4
+        + _pack_reward(r.reward)
+        + seed
+        + msgpack.packb(r.length)
+        + msgpack.packb(r.update)
+    )
+
+
+def encode_result(r: Result) -> bytes:
+    """One record as msgpack ``[reward, seed, length, update]``."""
+    return _pack_record(r)
+
+
+def encode_results(rs: Sequence[Result]) -> bytes:
+    """A batch of 1 to :data:`MAX_BATCH_RECORDS` records as a msgpack array of 4-arrays."""
+    n = len(rs)
+    if not 1 <= n <= MAX_BATCH_RECORDS:
+        raise ProtocolError(f"a result batch holds 1 to {MAX_BATCH_RECORDS} records, got {n}")
+    return msgpack.Packer().pack_array_header(n) + b"".join(_pack_record(r) for r in rs)
+
+
+def _record_from_obj(obj: Any, what: str) -> Result:
+    if type(obj) is not list or len(obj) != 4:
+        got = f"an array of {len(obj)}" if type(obj) is list else type(obj).__name__
+        raise ProtocolError(
+            f"{what}: expected an array of 4 fields [reward, seed, length, update], got {got}"
+        )
+    reward, seed, length, update = obj
+    if type(reward) not in (int, float):
+        raise ProtocolError(f"{what}: reward must be a number, got {type(reward).__name__}")
+    if seed is not None and type(seed) is not int:
+        raise ProtocolError(f"{what}: seed must be an int or nil, got {type(seed).__name__}")
+    try:
+        return Result(reward, seed, length, update)
+    except ProtocolError as e:
+        raise ProtocolError(f"{what}: {e}") from None
+
+
+def decode_result(data: bytes) -> Result:
+    """Decode one record; anything but a valid record raises :class:`ProtocolError`."""
+    buf = require_bytes(data, "result record", MAX_RECORD_BYTES)
+    # Arrays a little longer than 4 still unpack, so a wrong arity gets its own message.
+    obj = unpack_strict(buf, "result record", max_array_len=16)
+    return _record_from_obj(obj, "result record")
+
+
+def decode_results(data: bytes) -> list[Result]:
+    """Decode a batch, or a single bare record (returned as a one-element list)."""
+    buf = require_bytes(data, "result batch", MAX_BATCH_BYTES)
+    obj = unpack_strict(buf, "result batch", max_array_len=MAX_BATCH_RECORDS)
+    if type(obj) is list and obj and type(obj[0]) is list:
+        return [_record_from_obj(rec, f"result batch record {i}") for i, rec in enumerate(obj)]
+    if type(obj) is list and not obj:
+        raise ProtocolError("result batch: empty batch (a batch holds at least one record)")
+    if len(buf) > MAX_RECORD_BYTES:
+        raise ProtocolError(
+            f"result record: {len(buf)} bytes is over the limit of {MAX_RECORD_BYTES} bytes"
+        )
+    return [_record_from_obj(obj, "result record")]
