@@ -1,0 +1,3 @@
+from dfd.learner.cli import main
+
+main()

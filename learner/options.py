@@ -1,0 +1,270 @@
+"""Every option of `dfd-learner serve`, in one frozen dataclass.
+
+Each field's docstring (the string literal under it) is also its `--help` text; the CLI reads them
+from here so the two never drift. Derived values are properties, never fields rewritten after
+parsing. Validation that needs no environment is in `validate()`; `check_env()` also makes the env
+once to check its spaces, before any process is spawned.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import inspect
+import re
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+METHODS = ("dfd", "fd", "es")
+OPTIMIZERS = ("adam", "sgd")
+POLICIES = ("gaussian-mlp", "mlp", "linear")
+_RUN_ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+
+
+class OptionError(ValueError):
+    """An option value a user must fix; the message names the option."""
+
+
+@dataclass(frozen=True)
+class LearnerOptions:
+    env: str = "Hopper-v5"
+    """Gymnasium env id with Box observation and Box action spaces."""
+    method: str = "dfd"
+    """Gradient estimator: dfd (reuses delayed results), fd (discards them) or es (Salimans et al.)."""
+    seed: int = 0
+    """Seed of θ's initialisation and of the learner's random state."""
+    total_timesteps: int = 50_000_000
+    """Env steps of training results (used or discarded) after which the run ends; eval excluded."""
+    batch_size: int = 40
+    """Results per update (N); for es this is N evaluations, i.e. N/2 antithetic pairs."""
+    sigma: float = 0.02
+    """Perturbation scale σ: workers evaluate θ + σε."""
+    lr: float = 0.01
+    """Learning rate of the optimizer."""
+    optimizer: str = "adam"
+    """Update rule: adam (β 0.9/0.999, ε 1e-8, gradient ascent) or sgd."""
+    max_staleness: int = 20
+    """Oldest result used, in updates behind θ_u; older results are dropped and counted."""
+    policy: str = "gaussian-mlp"
+    """Policy: gaussian-mlp (the paper's), mlp (deterministic) or linear (ARS-style)."""
+    hidden: tuple[int, ...] = (64, 64)
+    """Hidden layer sizes, comma separated (e.g. 64,64); ignored by the linear policy."""
+    eval_episodes: int = 10
+    """Episodes of the unperturbed mean policy per evaluation (0 disables evaluation)."""
+    eval_every: int = 5
+    """Evaluate θ_u every this many updates (the paper measured every update)."""
+    run_id: str = ""
+    """Name of the run in Zenoh keys (dfd/RUN_ID/...); default: the run dir's name."""
+    run_dir: Path | None = None
+    """Directory for metrics.jsonl, summary.json, config.toml and the checkpoint; default runs/RUN_ID."""
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    """Zenoh endpoints to listen on, comma separated (tcp/0.0.0.0:7447 to accept other hosts)."""
+    connect: tuple[str, ...] = ()
+    """Zenoh endpoints to connect to, e.g. a router's tcp/router:7447."""
+    mode: str = "peer"
+    """Zenoh session mode: peer (workers connect to the learner) or client (of a router)."""
+    multicast: bool = False
+    """Enable Zenoh multicast scouting (off: endpoints are explicit)."""
+    local_workers: int = 0
+    """Worker processes to spawn on this host, connected over loopback."""
+    envs_per_worker: int = 0
+    """Envs each local worker process steps in lockstep (0: the worker's default)."""
+    resume: bool = False
+    """Continue the run in --run-dir from its checkpoint (a new run starts if there is none)."""
+    zenoh_config: Path | None = None
+    """Zenoh JSON5 config file (TLS, auth, access control, ...); the flags above override it."""
+    noise_size: int = 2**26
+    """Entries (float32) of the shared noise table; one copy per host."""
+    noise_seed: int = 123
+    """Seed of the shared noise table's contents."""
+    checkpoint_every: int = 10
+    """Write the checkpoint every this many updates (and at exit)."""
+    obs_clip: float = 5.0
+    """Standardized observations are clipped to ±this."""
+    progress: str = "auto"
+    """Progress display: auto (a bar on a terminal), bar, or log (plain lines)."""
+    started_at: float = field(default_factory=time.time, compare=False)
+    """Wall-clock start, for the default run id."""
+
+    # ------------------------------------------------------------------ derived values
+    @property
+    def resolved_run_id(self) -> str:
+        if self.run_id:
+            return self.run_id
+        if self.run_dir is not None:
+            return _slug(Path(self.run_dir).resolve().name)
+        stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(self.started_at))
+        return _slug(f"{self.env}-{self.method}-s{self.seed}-{stamp}")
+
+    @property
+    def resolved_run_dir(self) -> Path:
+        if self.run_dir is not None:
+            return Path(self.run_dir)
+        return Path("runs") / self.resolved_run_id
+
+    @property
+    def local_connect_endpoint(self) -> str:
+        """Where local workers connect: the first TCP listen endpoint, on loopback."""
+        for ep in self.listen:
+            proto, _, addr = ep.partition("/")
+            if proto in ("tcp", "tls") and addr:
+                host, _, port = addr.rpartition(":")
+                if host in ("0.0.0.0", "[::]", "::", ""):
+                    host = "127.0.0.1"
+                return f"{proto}/{host}:{port}"
+        if self.connect:
+            return self.connect[0]
+        raise OptionError("--local-workers needs a tcp --listen endpoint (or --connect)")
+
+    def validate(self) -> LearnerOptions:
+        def need(cond: bool, msg: str) -> None:
+            if not cond:
+                raise OptionError(msg)
+
+        need(self.method in METHODS, f"--method must be one of {', '.join(METHODS)}, not {self.method!r}")
+        need(self.optimizer in OPTIMIZERS, f"--optimizer must be adam or sgd, not {self.optimizer!r}")
+        need(self.policy in POLICIES, f"--policy must be one of {', '.join(POLICIES)}, not {self.policy!r}")
+        need(self.mode in ("peer", "client"), f"--mode must be peer or client, not {self.mode!r}")
+        need(self.progress in ("auto", "bar", "log"), "--progress must be auto, bar or log")
+        need(self.sigma > 0 and self.sigma < float("inf"), f"--sigma must be > 0, got {self.sigma}")
+        need(self.lr > 0 and self.lr < float("inf"), f"--lr must be > 0, got {self.lr}")
+        need(self.batch_size >= 2, f"--batch-size must be at least 2, got {self.batch_size}")
+        need(
+            self.method != "es" or self.batch_size % 2 == 0,
+            f"--batch-size must be even for es (antithetic pairs), got {self.batch_size}",
+        )
+        need(self.total_timesteps >= 1, f"--total-timesteps must be >= 1, got {self.total_timesteps}")
+        need(self.max_staleness >= 0, f"--max-staleness must be >= 0, got {self.max_staleness}")
+        need(self.eval_episodes >= 0, f"--eval-episodes must be >= 0, got {self.eval_episodes}")
+        need(self.eval_every >= 1, f"--eval-every must be >= 1, got {self.eval_every}")
+        need(self.local_workers >= 0, f"--local-workers must be >= 0, got {self.local_workers}")
+        need(self.envs_per_worker >= 0, f"--envs-per-worker must be >= 0, got {self.envs_per_worker}")
+        need(self.checkpoint_every >= 1, f"--checkpoint-every must be >= 1, got {self.checkpoint_every}")
+        need(self.noise_size >= 1024, f"--noise-size must be >= 1024, got {self.noise_size}")
+        need(self.obs_clip > 0, f"--obs-clip must be > 0, got {self.obs_clip}")
+        need(all(h >= 1 for h in self.hidden), f"--hidden sizes must be >= 1, got {self.hidden}")
+        need(bool(self.listen) or bool(self.connect), "give at least one --listen or --connect endpoint")
+        need(
+            self.run_id == "" or bool(_RUN_ID_RE.match(self.run_id)),
+            f"--run-id must match [A-Za-z0-9_-]{{1,64}}, got {self.run_id!r}",
+        )
+        if self.zenoh_config is not None:
+            need(Path(self.zenoh_config).is_file(), f"--zenoh-config: no such file {self.zenoh_config}")
+        if self.local_workers:
+            self.local_connect_endpoint  # noqa: B018 - raises OptionError when impossible
+        return self
+
+    def check_env(self) -> tuple[int, int]:
+        """Make the env once: it must exist and have Box spaces. Returns (obs_dim, act_dim)."""
+        import gymnasium as gym
+        import numpy as np
+
+        try:
+            env = gym.make(self.env)
+        except Exception as exc:  # gymnasium raises several types for unknown or broken ids
+            raise OptionError(f"--env {self.env!r}: {exc}") from None
+        try:
+            obs_space, act_space = env.observation_space, env.action_space
+            if not isinstance(act_space, gym.spaces.Box):
+                raise OptionError(
+                    f"--env {self.env!r} has a {type(act_space).__name__} action space; "
+                    "dfd needs a continuous (Box) action space"
+                )
+            if not isinstance(obs_space, gym.spaces.Box):
+                raise OptionError(
+                    f"--env {self.env!r} has a {type(obs_space).__name__} observation space; "
+                    "dfd needs a Box observation space"
+                )
+            return int(np.prod(obs_space.shape)), int(np.prod(act_space.shape))
+        finally:
+            env.close()
+
+    def to_toml(self) -> str:
+        """The resolved options as TOML (RUN_DIR/config.toml); readable back by --config."""
+        lines = []
+        for f in dataclasses.fields(self):
+            if f.name == "started_at":
+                continue
+            value = getattr(self, f.name)
+            if f.name == "run_id":
+                value = self.resolved_run_id
+            elif f.name == "run_dir":
+                value = str(self.resolved_run_dir)
+            if value is None:
+                continue
+            lines.append(f"{f.name.replace('_', '-')} = {_toml_value(value)}")
+        return "\n".join(lines) + "\n"
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, (tuple, list)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    s = str(value).replace("\\", "\\\\").replace('"', '\\"')
+    return f'"{s}"'
+
+
+def _slug(text: str) -> str:
+    s = re.sub(r"[^A-Za-z0-9_-]+", "-", text).strip("-")
+    return (s or "run")[:64]
+
+
+def option_help() -> dict[str, str]:
+    """Field name → the docstring under it (used as --help text)."""
+    src = inspect.getsource(LearnerOptions)
+    tree = ast.parse(src)
+    cls = tree.body[0]
+    assert isinstance(cls, ast.ClassDef)
+    out: dict[str, str] = {}
+    body = cls.body
+    for node, nxt in zip(body, body[1:], strict=False):
+        if (
+            isinstance(node, ast.AnnAssign)
+            and isinstance(node.target, ast.Name)
+            and isinstance(nxt, ast.Expr)
+            and isinstance(nxt.value, ast.Constant)
+            and isinstance(nxt.value.value, str)
+        ):
+            out[node.target.id] = nxt.value.value
+    return out
+
+
+def parse_count(text: str | int) -> int:
+    """Parse a count such as 3000000, 3_000_000, 3e6 or 3M into an int."""
+    if isinstance(text, int):
+        return text
+    s = str(text).strip().replace("_", "").replace(",", "")
+    mult = 1
+    if s and s[-1] in "kKmMgG":
+        mult = {"k": 10**3, "m": 10**6, "g": 10**9}[s[-1].lower()]
+        s = s[:-1]
+    try:
+        value = float(s) * mult
+    except ValueError:
+        raise OptionError(f"not a count: {text!r} (use e.g. 3000000, 3_000_000 or 3e6)") from None
+    if value != value or value in (float("inf"), float("-inf")) or value != int(value):
+        raise OptionError(f"not a whole count: {text!r}")
+    return int(value)
+
+
+def parse_int_list(text: str | tuple[int, ...] | list[int]) -> tuple[int, ...]:
+    if isinstance(text, (tuple, list)):
+        return tuple(int(v) for v in text)
+    s = str(text).strip()
+    if s in ("", "none"):
+        return ()
+    try:
+        return tuple(int(v) for v in s.split(",") if v.strip())
+    except ValueError:
+        raise OptionError(f"--hidden must be comma-separated integers, got {text!r}") from None
+
+
+def parse_endpoints(text: str | tuple[str, ...] | list[str]) -> tuple[str, ...]:
+    if isinstance(text, (tuple, list)):
+        return tuple(str(v) for v in text)
+    return tuple(v.strip() for v in str(text).split(",") if v.strip())

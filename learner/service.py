@@ -1,0 +1,601 @@
+"""The learner service: the loop that turns workers' results into updates of θ.
+
+Paper, section "DFD Implementation" (Algorithm 1, DFD Learner): transmit θ_u and u, collect N
+results, standardize rewards, form λ_i = σε_i + θ_{u_i} − θ_u, compute g_DFD, update θ, repeat until
+the timestep budget is spent. Evaluation of θ_u runs on the workers (the paper's suggestion for
+when the learner would otherwise stall), on the mean policy, and never counts in the budget.
+
+`Learner` is the loop's state and logic, without a clock source or a transport; `serve` wires it
+to the Zenoh transport, the run directory and the terminal.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import secrets
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dfd.learner.batcher import Batcher, EvalTracker, ThetaWindow, Verdict
+from dfd.learner.estimators import estimate
+from dfd.learner.optim import make_optimizer
+from dfd.learner.options import LearnerOptions
+from dfd.learner.state import LearnerState, StateError, load_state, save_state
+from dfd.protocol.codec import ThetaMessage, encode_theta
+from dfd.protocol.errors import ProtocolError
+from dfd.protocol.keys import Keys, parse_results_key
+from dfd.protocol.noise import NoiseTable
+from dfd.protocol.normalizer import RunningStat, decode_obs_delta
+from dfd.protocol.policy import PolicySpec
+from dfd.protocol.records import Result, decode_results, split_seed
+from dfd.protocol.runconfig import RunConfig, encode_run_config
+from dfd.protocol.status import decode_status
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT = "checkpoint.npz"
+METRICS = "metrics.jsonl"
+SUMMARY = "summary.json"
+CONFIG = "config.toml"
+
+
+class _RateLimitedLog:
+    """Logs the first few events of each reason, then one line every `every` seconds."""
+
+    def __init__(self, every: float = 10.0, first: int = 3) -> None:
+        self.every, self.first = every, first
+        self._seen: Counter[str] = Counter()
+        self._last: dict[str, float] = {}
+
+    def warn(self, reason: str, msg: str, now: float) -> None:
+        self._seen[reason] += 1
+        n = self._seen[reason]
+        if n <= self.first or now - self._last.get(reason, 0.0) >= self.every:
+            self._last[reason] = now
+            log.warning("rejected (%s, %d so far): %s", reason, n, msg)
+
+
+@dataclass
+class Learner:
+    """θ_u, the optimizer, the θ window, the batcher and every counter of one run."""
+
+    opts: LearnerOptions
+    spec: PolicySpec
+    noise: NoiseTable
+    run_config: RunConfig
+    theta: np.ndarray
+    max_episode_steps: int | None
+    incarnation: int = field(default_factory=lambda: secrets.randbits(63))
+    update: int = 0
+    timesteps: int = 0
+    wall_s_before: float = 0.0
+    rejected: Counter[str] = field(default_factory=Counter)
+    rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
+
+    def __post_init__(self) -> None:
+        o = self.opts
+        self.optimizer = make_optimizer(o.optimizer, self.spec.num_params, o.lr)
+        self.window = ThetaWindow(o.max_staleness)
+        self.window.push(self.update, self.theta)
+        self.batcher = Batcher(o.batch_size, o.max_staleness, o.method)
+        self.evals = EvalTracker()
+        self.obs_stat = RunningStat(self.spec.obs_dim)
+        self.obs_snapshot = (
+            np.zeros(self.spec.obs_dim, np.float32),
+            np.ones(self.spec.obs_dim, np.float32),
+        )
+        self.update_timesteps: dict[int, int] = {self.update: self.timesteps}
+        self.eval_history: list[tuple[int, int, float]] = []  # (update, timesteps at u, mean)
+        self.last_estimate = None
+        self.worker_busy: dict[str, float] = {}
+        self._rlog = _RateLimitedLog()
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def create(cls, opts: LearnerOptions, obs_dim: int, act_dim: int, max_episode_steps):
+        spec = PolicySpec(opts.policy, obs_dim, act_dim, tuple(opts.hidden))
+        rng = np.random.default_rng(opts.seed)
+        theta = spec.init(rng).astype(np.float32)
+        noise = NoiseTable.shared(opts.noise_seed, opts.noise_size)
+        incarnation = secrets.randbits(63)
+        cfg = make_run_config(opts, incarnation)
+        return cls(
+            opts=opts, spec=spec, noise=noise, run_config=cfg, theta=theta,
+            max_episode_steps=max_episode_steps, incarnation=incarnation, rng=rng,
+        )
+
+    # ------------------------------------------------------------------ messages in
+    @property
+    def budget_left(self) -> int:
+        return self.opts.total_timesteps - self.batcher.budget_timesteps
+
+    def ingest_results(self, key: str, payload: bytes, now: float = 0.0) -> None:
+        try:
+            incarnation = parse_results_key(key)
+        except ProtocolError as exc:
+            self._reject("bad_key", str(exc), now)
+            return
+        if incarnation != self.incarnation:
+            self._reject(
+                "other_incarnation",
+                f"results for learner incarnation {incarnation}, this learner is {self.incarnation}",
+                now,
+            )
+            return
+        try:
+            results = decode_results(payload)
+        except ProtocolError as exc:
+            self._reject("malformed", str(exc), now)
+            return
+        for r in results:
+            self.ingest_result(r, now)
+
+    def ingest_result(self, r: Result, now: float = 0.0) -> None:
+        d = self.spec.num_params
+        if self.max_episode_steps is not None and r.length > self.max_episode_steps:
+            self._reject("bad_length", f"length {r.length} > the env's limit", now)
+            return
+        if r.seed is not None:
+            offset, _sign = split_seed(r.seed)
+            if not self.noise.valid_offset(offset, d):
+                self._reject("bad_seed", f"seed {r.seed} is outside the noise table", now)
+                return
+        verdict = self.batcher.add(r, self.update)
+        if verdict is Verdict.FUTURE_REJECTED:
+            self._reject("future_update", f"update {r.update} > current {self.update}", now)
+        elif verdict is Verdict.STALE_DROPPED:
+            self.rejected["too_stale"] += 1
+        elif verdict is Verdict.EVALUATION:
+            self.evals.add(r)
+
+    def ingest_obs(self, payload: bytes, now: float = 0.0) -> None:
+        try:
+            delta = decode_obs_delta(payload, self.spec.obs_dim)
+        except ProtocolError as exc:
+            self._reject("malformed_obs", str(exc), now)
+            return
+        self.obs_stat.merge(delta)
+
+    def ingest_status(self, key: str, payload: bytes, now: float = 0.0) -> None:
+        try:
+            status = decode_status(payload)
+        except ProtocolError as exc:
+            self._reject("malformed_status", str(exc), now)
+            return
+        self.worker_busy[key] = status.busy
+
+    def _reject(self, reason: str, msg: str, now: float) -> None:
+        self.rejected[reason] += 1
+        self._rlog.warn(reason, msg, now)
+
+    # ------------------------------------------------------------------ the update
+    def ready(self) -> bool:
+        return self.batcher.ready()
+
+    def step(self) -> dict:
+        """One update from the next batch; returns the metrics fields it produced."""
+        batch = self.batcher.take(self.update)
+        est = estimate(
+            self.opts.method, batch, theta_u=self.theta, update=self.update,
+            window=self.window, noise=self.noise, sigma=self.opts.sigma,
+        )
+        delta = self.optimizer.step(est.grad)
+        self.theta = (self.theta.astype(np.float64) + delta).astype(np.float32)
+        self.update += 1
+        self.window.push(self.update, self.theta)
+        if self.obs_stat.count > 1:
+            self.obs_snapshot = (
+                self.obs_stat.mean.astype(np.float32),
+                self.obs_stat.std.astype(np.float32),
+            )
+        self.update_timesteps[self.update] = self.batcher.budget_timesteps
+        for u in [u for u in self.update_timesteps if u < self.update - 10_000]:
+            del self.update_timesteps[u]
+        self.last_estimate = est
+        rewards = np.array([r.reward for r in batch], dtype=np.float64)
+        return {
+            "batch_return_mean": float(rewards.mean()) if rewards.size else None,
+            "batch_return_max": float(rewards.max()) if rewards.size else None,
+            "batch_length_mean": float(np.mean([r.length for r in batch])) if batch else None,
+            "delayed_fraction": float(est.delayed_fraction),
+            "mean_staleness": float(est.mean_staleness),
+            "grad_norm": float(np.linalg.norm(est.grad)),
+        }
+
+    def eval_quota(self, workers: int) -> int:
+        o = self.opts
+        if o.eval_episodes == 0 or self.update % o.eval_every != 0:
+            return 0
+        return -(-o.eval_episodes // max(1, workers))
+
+    def theta_message(self, workers: int) -> ThetaMessage:
+        mean, std = self.obs_snapshot
+        return ThetaMessage(
+            incarnation=self.incarnation, update=self.update, theta=self.theta,
+            obs_mean=mean, obs_std=std, obs_clip=self.opts.obs_clip,
+            eval_quota=self.eval_quota(workers),
+        )
+
+    def completed_evals(self) -> list[tuple[int, float, int]]:
+        """Evaluations that are complete now: (update, mean return, episodes)."""
+        done = self.evals.pop_complete(self.opts.eval_episodes, self.update)
+        out = []
+        for u, returns in done:
+            if not returns:
+                continue
+            mean = float(np.mean(returns))
+            ts = self.update_timesteps.get(u, self.batcher.budget_timesteps)
+            self.eval_history.append((u, ts, mean))
+            out.append((u, mean, len(returns)))
+        return out
+
+    def final_eval_return(self) -> float | None:
+        if not self.eval_history:
+            return None
+        cutoff = 0.95 * self.batcher.budget_timesteps
+        tail = [m for (_u, ts, m) in self.eval_history if ts >= cutoff]
+        if not tail:
+            tail = [self.eval_history[-1][2]]
+        return float(np.mean(tail))
+
+    # ------------------------------------------------------------------ persistence
+    def to_state(self, wall_s: float) -> LearnerState:
+        updates = sorted(self.window.updates())
+        return LearnerState(
+            run_id=self.run_config.run_id,
+            incarnation=self.incarnation,
+            update=self.update,
+            timesteps=self.batcher.budget_timesteps,
+            theta=self.theta,
+            optimizer_name=self.opts.optimizer,
+            optimizer_state=self.optimizer.state_dict(),
+            window_updates=np.array(updates, dtype=np.int64),
+            window_thetas=np.stack([self.window.get(u) for u in updates]).astype(np.float32),
+            obs_count=float(self.obs_stat.count),
+            obs_mean=np.asarray(self.obs_stat.mean, np.float64),
+            obs_m2=np.asarray(self.obs_stat.m2, np.float64),
+            rng_state=json.dumps(self.rng.bit_generator.state),
+            counters=self._counters(),
+            pending=list(self.batcher.pending_results()),
+            config=json.dumps(
+                {
+                    "eval_history": self.eval_history[-2000:],
+                    "update_timesteps": {str(k): v for k, v in self.update_timesteps.items()},
+                    "obs_snapshot": [self.obs_snapshot[0].tolist(), self.obs_snapshot[1].tolist()],
+                }
+            ),
+            wall_s=wall_s,
+        )
+
+    def _counters(self) -> dict[str, int]:
+        c = {f"batcher_{k}": int(v) for k, v in self.batcher.counters().items()}
+        c.update({f"rejected_{k}": int(v) for k, v in self.rejected.items()})
+        return c
+
+    @classmethod
+    def restore(cls, opts: LearnerOptions, state: LearnerState, obs_dim, act_dim, max_steps):
+        spec = PolicySpec(opts.policy, obs_dim, act_dim, tuple(opts.hidden))
+        if state.theta.shape != (spec.num_params,):
+            raise StateError(
+                f"checkpoint θ has {state.theta.shape[0]} parameters; the policy has {spec.num_params}"
+            )
+        noise = NoiseTable.shared(opts.noise_seed, opts.noise_size)
+        incarnation = secrets.randbits(63)
+        while incarnation == state.incarnation:
+            incarnation = secrets.randbits(63)
+        cfg = make_run_config(opts, incarnation)
+        rng = np.random.default_rng()
+        rng.bit_generator.state = json.loads(state.rng_state)
+        self = cls(
+            opts=opts, spec=spec, noise=noise, run_config=cfg, theta=state.theta.copy(),
+            max_episode_steps=max_steps, incarnation=incarnation, update=state.update,
+            wall_s_before=state.wall_s, rng=rng,
+        )
+        self.optimizer.load_state_dict(state.optimizer_state)
+        self.window = ThetaWindow(opts.max_staleness)
+        for u, th in zip(state.window_updates.tolist(), state.window_thetas, strict=True):
+            self.window.push(int(u), th.copy())
+        self.obs_stat = RunningStat.from_moments(state.obs_count, state.obs_mean, state.obs_m2)
+        self.batcher.restore(state.pending, state.counters, state.timesteps)
+        for k, v in state.counters.items():
+            if k.startswith("rejected_"):
+                self.rejected[k[len("rejected_"):]] = int(v)
+        extra = json.loads(state.config) if state.config else {}
+        self.eval_history = [tuple(x) for x in extra.get("eval_history", [])]
+        self.update_timesteps = {int(k): v for k, v in extra.get("update_timesteps", {}).items()}
+        if "obs_snapshot" in extra:
+            m, s = extra["obs_snapshot"]
+            self.obs_snapshot = (np.array(m, np.float32), np.array(s, np.float32))
+        return self
+
+
+def make_run_config(opts: LearnerOptions, incarnation: int) -> RunConfig:
+    return RunConfig(
+        run_id=opts.resolved_run_id,
+        incarnation=incarnation,
+        env_id=opts.env,
+        env_kwargs={},
+        policy_kind=opts.policy,
+        hidden=tuple(opts.hidden),
+        sigma=opts.sigma,
+        method=opts.method,
+        noise_seed=opts.noise_seed,
+        noise_size=opts.noise_size,
+        eval_episodes=opts.eval_episodes,
+        eval_every=opts.eval_every,
+        obs_clip=opts.obs_clip,
+        obs_stat_every_s=1.0,
+        max_staleness=opts.max_staleness,
+        batch_size=opts.batch_size,
+    )
+
+
+# ====================================================================== the service
+
+
+class _Stop:
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        self.reason = ""
+
+    def set(self, reason: str) -> None:
+        if not self.event.is_set():
+            self.reason = reason
+        self.event.set()
+
+
+def _env_facts(env_id: str) -> tuple[int, int, int | None]:
+    import gymnasium as gym
+
+    env = gym.make(env_id)
+    try:
+        obs_dim = int(np.prod(env.observation_space.shape))
+        act_dim = int(np.prod(env.action_space.shape))
+        return obs_dim, act_dim, env.spec.max_episode_steps if env.spec else None
+    finally:
+        env.close()
+
+
+def serve(opts: LearnerOptions, *, stop: threading.Event | None = None) -> int:
+    """Run the learner until the budget is spent or it is told to stop. Returns an exit code."""
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    run_dir = opts.resolved_run_dir
+    run_dir.mkdir(parents=True, exist_ok=True)
+    ckpt = run_dir / CHECKPOINT
+    obs_dim, act_dim, max_steps = _env_facts(opts.env)
+    if ckpt.exists() and opts.resume:
+        try:
+            state = load_state(ckpt)
+        except StateError as exc:
+            log.error("cannot resume from %s: %s", ckpt, exc)
+            return 2
+        opts = _with_run_id(opts, state.run_id)
+        learner = Learner.restore(opts, state, obs_dim, act_dim, max_steps)
+        log.info("resumed %s at update %d, %d timesteps", ckpt, learner.update, learner.timesteps)
+    else:
+        if ckpt.exists():
+            log.error(
+                "%s already holds a run; pass --resume to continue it, or choose another --run-dir",
+                run_dir,
+            )
+            return 2
+        if opts.resume:
+            log.warning("no checkpoint in %s: starting a new run", run_dir)
+        learner = Learner.create(opts, obs_dim, act_dim, max_steps)
+    (run_dir / CONFIG).write_text(opts.to_toml())
+    keys = Keys(learner.run_config.run_id)
+
+    stop_flag = _Stop()
+    if stop is not None:
+        threading.Thread(
+            target=lambda: (stop.wait(), stop_flag.set("stopped")), daemon=True
+        ).start()
+    old_handlers = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old_handlers[sig] = signal.signal(sig, lambda s, f: stop_flag.set(signal.Signals(s).name))
+
+    from dfd.learner.transport import OBS, RESULTS, STATUS, open_learner_transport
+
+    workers_proc: subprocess.Popen | None = None
+    try:
+        with open_learner_transport(
+            keys, mode=opts.mode, listen=opts.listen, connect=opts.connect,
+            config_file=opts.zenoh_config, multicast=opts.multicast,
+        ) as transport:
+            transport.set_config(encode_run_config(learner.run_config))
+            transport.publish_theta(encode_theta(learner.theta_message(transport.worker_count)))
+            log.info(
+                "run %s: %s on %s, d=%d, listening on %s",
+                keys.run_id, opts.method, opts.env, learner.spec.num_params,
+                ",".join(opts.listen) or "-",
+            )
+            if opts.local_workers:
+                workers_proc = _spawn_local_workers(opts, keys.run_id)
+            _loop(learner, transport, run_dir, stop_flag, (RESULTS, OBS, STATUS))
+            # tell workers the run is over (twice: a put may race a worker's subscription)
+            end = json.dumps({"event": "end", "incarnation": learner.incarnation}).encode()
+            transport.publish_control(end)
+            time.sleep(0.2)
+            transport.publish_control(end)
+    finally:
+        for sig, h in old_handlers.items():
+            signal.signal(sig, h)
+        if workers_proc is not None:
+            _stop_local_workers(workers_proc)
+    return 0
+
+
+def _with_run_id(opts: LearnerOptions, run_id: str) -> LearnerOptions:
+    import dataclasses
+
+    if opts.run_id and opts.run_id != run_id:
+        log.warning("--run-id %s ignored: the checkpoint's run is %s", opts.run_id, run_id)
+    return dataclasses.replace(opts, run_id=run_id, run_dir=opts.resolved_run_dir)
+
+
+def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> None:
+    RESULTS, OBS, STATUS = kinds
+    opts = learner.opts
+    t0 = time.monotonic()
+    metrics_path = run_dir / METRICS
+    progress = _Progress(opts.progress, opts.total_timesteps)
+    last_ckpt_update = learner.update
+    pending_eval: tuple[int, float] | None = None
+    with open(metrics_path, "a", buffering=1) as metrics:
+        while not stop.event.is_set():
+            now = time.monotonic()
+            msgs = transport.inbox.drain(timeout=0.05)
+            for m in msgs:
+                if m.kind == RESULTS:
+                    learner.ingest_results(m.key, m.payload, now)
+                elif m.kind == OBS:
+                    learner.ingest_obs(m.payload, now)
+                else:
+                    learner.ingest_status(m.key, m.payload, now)
+            learner.rejected["inbox_overflow"] = transport.inbox.overflow
+            if learner.rejected["inbox_overflow"] == 0:
+                del learner.rejected["inbox_overflow"]
+            for u, mean, _n in learner.completed_evals():
+                pending_eval = (u, mean)
+            while learner.ready() and learner.budget_left > 0:
+                fields = learner.step()
+                workers = transport.worker_count
+                transport.publish_theta(encode_theta(learner.theta_message(workers)))
+                wall = learner.wall_s_before + time.monotonic() - t0
+                row = {
+                    "update": learner.update,
+                    "timesteps": learner.batcher.budget_timesteps,
+                    "wall_s": round(wall, 3),
+                    "eval_return": pending_eval[1] if pending_eval else None,
+                    "eval_update": pending_eval[0] if pending_eval else None,
+                    **fields,
+                    "discarded": learner.batcher.discarded_total,
+                    "rejected": sum(learner.rejected.values()),
+                    "workers": workers,
+                    "worker_busy_fraction": (
+                        float(np.mean(list(learner.worker_busy.values())))
+                        if learner.worker_busy else None
+                    ),
+                }
+                pending_eval = None
+                metrics.write(json.dumps(row) + "\n")
+                progress.show(row)
+                if learner.update - last_ckpt_update >= opts.checkpoint_every:
+                    save_state(run_dir / CHECKPOINT, learner.to_state(wall))
+                    last_ckpt_update = learner.update
+            if learner.budget_left <= 0:
+                stop.set("budget")
+        wall = learner.wall_s_before + time.monotonic() - t0
+        progress.close()
+        for u, mean, _n in learner.completed_evals():
+            metrics.write(json.dumps({"update": learner.update, "eval_update": u,
+                                      "eval_return": mean, "final": True}) + "\n")
+    save_state(run_dir / CHECKPOINT, learner.to_state(wall))
+    summary = {
+        "env": opts.env,
+        "method": opts.method,
+        "seed": opts.seed,
+        "run_id": learner.run_config.run_id,
+        "timesteps": learner.batcher.budget_timesteps,
+        "updates": learner.update,
+        "wall_s": round(wall, 3),
+        "env_steps_per_s": learner.batcher.budget_timesteps / wall if wall > 0 else 0.0,
+        "final_eval_return": learner.final_eval_return(),
+        "discarded": learner.batcher.discarded_total,
+        "rejected": sum(learner.rejected.values()),
+        "rejected_by_reason": dict(learner.rejected),
+        "stop_reason": stop.reason,
+        "completed": learner.budget_left <= 0,
+    }
+    tmp = run_dir / (SUMMARY + ".tmp")
+    tmp.write_text(json.dumps(summary, indent=2) + "\n")
+    os.replace(tmp, run_dir / SUMMARY)
+    log.info(
+        "run %s ended (%s): %d updates, %d timesteps, %.0f env steps/s, final eval %s",
+        learner.run_config.run_id, stop.reason, learner.update, summary["timesteps"],
+        summary["env_steps_per_s"], summary["final_eval_return"],
+    )
+
+
+class _Progress:
+    """A one-line progress bar on a terminal; a plain log line every few seconds otherwise."""
+
+    def __init__(self, mode: str, total: int) -> None:
+        self.bar = mode == "bar" or (mode == "auto" and sys.stderr.isatty())
+        self.total = total
+        self.t0 = time.monotonic()
+        self.last = 0.0
+        self.last_eval = None
+        self.n = 0
+
+    def show(self, row: dict) -> None:
+        self.n += 1
+        if row.get("eval_return") is not None:
+            self.last_eval = row["eval_return"]
+        now = time.monotonic()
+        interval = 0.2 if self.bar else 5.0
+        if now - self.last < interval:
+            return
+        self.last = now
+        frac = min(1.0, row["timesteps"] / self.total)
+        ups = self.n / max(1e-9, now - self.t0)
+        ev = "-" if self.last_eval is None else f"{self.last_eval:.1f}"
+        text = (
+            f"{row['timesteps']:>11,d}/{self.total:,d} steps  u={row['update']}  "
+            f"{ups:.2f} upd/s  eval {ev}  workers {row['workers']}"
+        )
+        if self.bar:
+            width = 24
+            filled = int(frac * width)
+            sys.stderr.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {frac:6.1%} {text}\x1b[K")
+            sys.stderr.flush()
+        else:
+            log.info("%s", text)
+
+    def close(self) -> None:
+        if self.bar:
+            sys.stderr.write("\n")
+            sys.stderr.flush()
+
+
+def _spawn_local_workers(opts: LearnerOptions, run_id: str) -> subprocess.Popen:
+    """Start `dfd-worker --procs N` on this host (a separate program: learner never imports it)."""
+    cmd = [
+        sys.executable, "-m", "dfd.worker",
+        "--connect", opts.local_connect_endpoint,
+        "--run-id", run_id,
+        "--procs", str(opts.local_workers),
+    ]
+    if opts.envs_per_worker:
+        cmd += ["--envs-per-proc", str(opts.envs_per_worker)]
+    env = dict(os.environ)
+    for k in ("DFD_CONNECT", "DFD_RUN_ID", "DFD_PROCS", "DFD_ENVS_PER_PROC", "DFD_ZENOH_CONFIG"):
+        env.pop(k, None)
+    log.info("starting %d local worker process(es)", opts.local_workers)
+    return subprocess.Popen(cmd, env=env, stdin=subprocess.DEVNULL, start_new_session=True)
+
+
+def _stop_local_workers(proc: subprocess.Popen, grace_s: float = 10.0) -> None:
+    try:
+        proc.wait(timeout=grace_s)
+        return
+    except subprocess.TimeoutExpired:
+        pass
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout=5.0)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()

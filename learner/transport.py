@@ -1,0 +1,168 @@
+"""The learner's Zenoh session: everything the learner sends and receives, and nothing else.
+
+Subscriptions are callbacks that only copy the payload into a bounded inbox (`Inbox`), so Zenoh's
+threads always drain: with BLOCK congestion control a consumer that stalls makes the publisher's
+transport close after 5 s. Decoding and validation happen on the learner's own loop. When the
+inbox is full (the learner is far behind), new messages are dropped and counted, never blocking.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections import deque
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import zenoh
+
+from dfd.protocol.keys import Keys
+from dfd.protocol.zenoh_config import build_config
+
+log = logging.getLogger(__name__)
+
+RESULTS = "results"
+OBS = "obs"
+STATUS = "status"
+
+
+@dataclass(frozen=True, slots=True)
+class Message:
+    kind: str  # RESULTS | OBS | STATUS
+    key: str
+    payload: bytes
+
+
+class Inbox:
+    """A bounded multi-producer queue that never blocks its producers (Zenoh callbacks)."""
+
+    def __init__(self, max_messages: int = 200_000) -> None:
+        self._q: deque[Message] = deque()
+        self._max = max_messages
+        self._cond = threading.Condition()
+        self.overflow = 0
+
+    def put(self, msg: Message) -> None:
+        with self._cond:
+            if len(self._q) >= self._max:
+                self.overflow += 1
+                return
+            self._q.append(msg)
+            self._cond.notify()
+
+    def drain(self, timeout: float = 0.0) -> list[Message]:
+        """Everything queued now; waits up to `timeout` seconds for the first message."""
+        with self._cond:
+            if not self._q and timeout > 0:
+                self._cond.wait(timeout)
+            out = list(self._q)
+            self._q.clear()
+            return out
+
+    def __len__(self) -> int:
+        return len(self._q)
+
+
+class LearnerTransport:
+    """Owns the learner's session; use `open_learner_transport` to get one that always closes."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, inbox: Inbox) -> None:
+        self.session = session
+        self.keys = keys
+        self.inbox = inbox
+        self._config_bytes = b""
+        self._theta_bytes = b""
+        self._workers: set[str] = set()
+        self._lock = threading.Lock()
+        block = zenoh.CongestionControl.BLOCK
+        self._theta_pub = session.declare_publisher(keys.theta, congestion_control=block)
+        self._control_pub = session.declare_publisher(keys.control, congestion_control=block)
+        self._decls = [
+            session.declare_subscriber(keys.results_all, self._on_results),
+            session.declare_subscriber(keys.obs_stats, self._on_obs),
+            session.declare_subscriber(keys.status_all, self._on_status),
+            session.declare_queryable(keys.config, self._on_config_query),
+            session.declare_queryable(keys.latest_theta, self._on_theta_query),
+            session.liveliness().declare_subscriber(keys.workers, self._on_liveliness, history=True),
+        ]
+
+    # --------------------------------------------------------------- callbacks (Zenoh threads)
+    def _on_results(self, sample: zenoh.Sample) -> None:
+        self.inbox.put(Message(RESULTS, str(sample.key_expr), sample.payload.to_bytes()))
+
+    def _on_obs(self, sample: zenoh.Sample) -> None:
+        self.inbox.put(Message(OBS, str(sample.key_expr), sample.payload.to_bytes()))
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        self.inbox.put(Message(STATUS, str(sample.key_expr), sample.payload.to_bytes()))
+
+    def _on_config_query(self, query: zenoh.Query) -> None:
+        if self._config_bytes:
+            query.reply(self.keys.config, self._config_bytes)
+
+    def _on_theta_query(self, query: zenoh.Query) -> None:
+        if self._theta_bytes:
+            query.reply(self.keys.latest_theta, self._theta_bytes)
+
+    def _on_liveliness(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._workers.add(key)
+            else:
+                self._workers.discard(key)
+
+    # --------------------------------------------------------------- learner loop side
+    @property
+    def worker_count(self) -> int:
+        with self._lock:
+            return len(self._workers)
+
+    def set_config(self, payload: bytes) -> None:
+        self._config_bytes = payload
+
+    def publish_theta(self, payload: bytes) -> None:
+        self._theta_bytes = payload
+        self._theta_pub.put(payload)
+
+    def publish_control(self, payload: bytes) -> None:
+        self._control_pub.put(payload)
+
+    def close(self) -> None:
+        for d in self._decls:
+            try:
+                d.undeclare()
+            except Exception:  # already gone with the session
+                log.debug("undeclare failed", exc_info=True)
+        for p in (self._theta_pub, self._control_pub):
+            try:
+                p.undeclare()
+            except Exception:
+                log.debug("undeclare failed", exc_info=True)
+
+
+@contextmanager
+def open_learner_transport(
+    keys: Keys,
+    *,
+    mode: str,
+    listen: tuple[str, ...],
+    connect: tuple[str, ...],
+    config_file: Path | None,
+    multicast: bool,
+    inbox_size: int = 200_000,
+) -> Iterator[LearnerTransport]:
+    config = build_config(
+        mode=mode, listen=listen, connect=connect, config_file=config_file, multicast=multicast
+    )
+    session = zenoh.open(config)
+    transport = None
+    try:
+        transport = LearnerTransport(session, keys, Inbox(inbox_size))
+        yield transport
+    finally:
+        if transport is not None:
+            transport.close()
+        session.close()

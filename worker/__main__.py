@@ -1,0 +1,3 @@
+from dfd.worker.cli import main
+
+main()

@@ -1,0 +1,55 @@
+"""Every option of `dfd-worker`, in one frozen dataclass (field docstrings are the --help text)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+
+class WorkerOptionError(ValueError):
+    """An option value a user must fix; the message names the option."""
+
+
+@dataclass(frozen=True)
+class WorkerOptions:
+    connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    """Zenoh endpoint(s) of the learner or of a router, comma separated (e.g. tcp/HOST:7447)."""
+    run_id: str = ""
+    """Run to work for; default: the one run that answers at --connect."""
+    procs: int = 1
+    """Worker processes to run on this host; they share one noise table."""
+    envs_per_proc: int = 0
+    """Envs each process steps in lockstep with one batched forward pass (0: the default)."""
+    mode: str = "client"
+    """Zenoh session mode: client (of the learner or a router) or peer."""
+    zenoh_config: Path | None = None
+    """Zenoh JSON5 config file (TLS, auth, ...); the flags above override it."""
+    seed: int | None = None
+    """Seed of the worker's random state (default: fresh entropy); process i uses seed + i."""
+    wait_s: float = 0.0
+    """Give up if no learner answers within this many seconds (0: keep waiting)."""
+    log_level: str = "info"
+    """Log level: debug, info, warning or error."""
+
+    def validate(self) -> WorkerOptions:
+        if not self.connect:
+            raise WorkerOptionError("--connect needs at least one endpoint, e.g. tcp/HOST:7447")
+        if self.procs < 1:
+            raise WorkerOptionError(f"--procs must be >= 1, got {self.procs}")
+        if self.envs_per_proc < 0:
+            raise WorkerOptionError(f"--envs-per-proc must be >= 0, got {self.envs_per_proc}")
+        if self.mode not in ("client", "peer"):
+            raise WorkerOptionError(f"--mode must be client or peer, not {self.mode!r}")
+        if self.wait_s < 0:
+            raise WorkerOptionError(f"--wait-s must be >= 0, got {self.wait_s}")
+        if self.log_level.lower() not in ("debug", "info", "warning", "error"):
+            raise WorkerOptionError(f"--log-level must be debug, info, warning or error")
+        if self.zenoh_config is not None and not Path(self.zenoh_config).is_file():
+            raise WorkerOptionError(f"--zenoh-config: no such file {self.zenoh_config}")
+        for ep in self.connect:
+            proto, sep, addr = ep.partition("/")
+            if not sep or not addr or proto not in ("tcp", "tls", "udp", "quic", "ws", "unixsock-stream"):
+                raise WorkerOptionError(
+                    f"--connect {ep!r} is not a Zenoh endpoint; write it as tcp/HOST:PORT"
+                )
+        return self

@@ -1,0 +1,241 @@
+"""The worker service: run episodes forever on the newest θ and send one record per episode.
+
+Paper, Algorithm 2 (DFD Worker), without the wait: the moment an episode ends the engine starts the
+next one on the newest θ the process holds. Results finished together go out as one message on
+`dfd/<run>/results/<incarnation>`, the incarnation of the learner whose θ they were evaluated on.
+When a new learner incarnation appears (a restart or a new run under the same id), episodes still
+running on the old θ are abandoned — no learner could use them — and the config is fetched again.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import os
+import resource
+import signal
+import socket
+import threading
+import time
+from dataclasses import dataclass
+
+from dfd.protocol.codec import ThetaMessage
+from dfd.protocol.keys import Keys
+from dfd.protocol.noise import NoiseTable
+from dfd.protocol.normalizer import encode_obs_delta
+from dfd.protocol.policy import PolicySpec
+from dfd.protocol.records import encode_results
+from dfd.protocol.runconfig import RunConfig
+from dfd.protocol.status import WorkerStatus, encode_status
+from dfd.worker.engine import DEFAULT_ENVS_PER_PROC, Engine
+from dfd.worker.options import WorkerOptions
+from dfd.worker.transport import WorkerTransport, open_worker_transport
+
+log = logging.getLogger(__name__)
+
+STATUS_EVERY_S = 2.0
+STEPS_PER_CALL = 200
+
+
+class WorkerStopped(Exception):
+    """The worker was told to stop before it could start working."""
+
+
+@dataclass
+class WorkerCounters:
+    episodes: int = 0
+    results_sent: int = 0
+    messages_sent: int = 0
+    abandoned_incarnations: int = 0
+
+
+def _peak_rss_bytes() -> int:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+def _wait_for_run(t: WorkerTransport, opts: WorkerOptions, stop: threading.Event) -> Keys:
+    """Find the run id (given or discovered) and wait until its learner answers."""
+    t0 = time.monotonic()
+    last_msg = -1e9
+    while not stop.is_set():
+        if opts.run_id:
+            keys = Keys(opts.run_id)
+            if t.fetch_config(keys, timeout=1.0) is not None:
+                return keys
+        else:
+            ids = t.discover_run_ids(timeout=1.0)
+            if len(ids) == 1:
+                return Keys(ids[0])
+            if len(ids) > 1:
+                raise WorkerStopped(
+                    f"several runs answer at {','.join(opts.connect)}: {', '.join(ids)}; "
+                    "choose one with --run-id"
+                )
+        waited = time.monotonic() - t0
+        if opts.wait_s and waited > opts.wait_s:
+            raise WorkerStopped(f"no learner answered at {','.join(opts.connect)} in {opts.wait_s:g} s")
+        if waited - last_msg >= 10.0:
+            last_msg = waited
+            what = f"run {opts.run_id!r}" if opts.run_id else "a run"
+            log.warning("waiting for the learner of %s at %s ...", what, ",".join(opts.connect))
+        stop.wait(0.5)
+    raise WorkerStopped("stopped while waiting for the learner")
+
+
+def _build_engine(cfg: RunConfig, noise: NoiseTable, opts: WorkerOptions, seed: int) -> Engine:
+    import gymnasium as gym
+
+    env = gym.make(cfg.env_id, **cfg.env_kwargs)
+    try:
+        spec = PolicySpec.from_spaces(cfg.policy_kind, env.observation_space, env.action_space,
+                                      tuple(cfg.hidden))
+    finally:
+        env.close()
+    return Engine(
+        env_id=cfg.env_id, env_kwargs=dict(cfg.env_kwargs), spec=spec, noise=noise,
+        sigma=cfg.sigma, num_envs=opts.envs_per_proc or DEFAULT_ENVS_PER_PROC, seed=seed,
+        antithetic=cfg.method == "es",
+    )
+
+
+def run_worker(opts: WorkerOptions, stop: threading.Event, index: int = 0) -> int:
+    """One worker process's life: connect, fetch, run episodes until the run ends or `stop`."""
+    worker_id = f"{socket.gethostname()}-{os.getpid()}"
+    seed = opts.seed + index if opts.seed is not None else int.from_bytes(os.urandom(8), "little")
+    counters = WorkerCounters()
+    with open_worker_transport(
+        mode=opts.mode, connect=opts.connect, config_file=opts.zenoh_config
+    ) as t:
+        try:
+            keys = _wait_for_run(t, opts, stop)
+        except WorkerStopped as exc:
+            if stop.is_set():
+                return 0
+            log.error("%s", exc)
+            return 1
+        t.attach(keys, worker_id)
+        cfg: RunConfig | None = None
+        engine: Engine | None = None
+        noise: NoiseTable | None = None
+        theta_inc: int | None = None
+        theta_update = -1
+        last_obs = last_status = time.monotonic()
+        busy_mark = (0.0, time.monotonic())
+        try:
+            while not stop.is_set():
+                msg: ThetaMessage | None = t.take_theta()
+                if msg is None and engine is None:
+                    msg = t.fetch_theta(keys, timeout=1.0)
+                    if msg is None:
+                        stop.wait(0.2)
+                        continue
+                if msg is not None and msg.incarnation != theta_inc:
+                    # a new learner (first θ, a restart, or a new run under this id)
+                    new_cfg = t.fetch_config(keys, timeout=2.0)
+                    if new_cfg is None or new_cfg.incarnation != msg.incarnation:
+                        stop.wait(0.2)
+                        continue
+                    if engine is not None:
+                        counters.abandoned_incarnations += 1
+                        engine.close()
+                        log.info("learner restarted (incarnation %d): abandoning episodes in flight",
+                                 msg.incarnation)
+                    cfg = new_cfg
+                    if noise is None or (noise.seed, noise.size) != (cfg.noise_seed, cfg.noise_size):
+                        noise = NoiseTable.shared(cfg.noise_seed, cfg.noise_size)
+                    engine = _build_engine(cfg, noise, opts, seed)
+                    theta_inc, theta_update = msg.incarnation, -1
+                    busy_mark = (engine.busy_s, time.monotonic())
+                    log.info("worker %s on run %s: %s, %s, %d envs", worker_id, keys.run_id,
+                             cfg.env_id, cfg.method, engine.num_envs)
+                if msg is not None and msg.update > theta_update:
+                    engine.set_theta(msg)
+                    theta_update = msg.update
+                assert engine is not None and cfg is not None and theta_inc is not None
+                if t.ended(theta_inc):
+                    log.info("the learner ended run %s", keys.run_id)
+                    break
+                results = engine.step_many(STEPS_PER_CALL)
+                if results:
+                    t.put_results(theta_inc, encode_results(results))
+                    counters.episodes += len(results)
+                    counters.results_sent += len(results)
+                    counters.messages_sent += 1
+                now = time.monotonic()
+                if now - last_obs >= cfg.obs_stat_every_s:
+                    delta = engine.take_obs_delta()
+                    if delta.count > 0:
+                        t.put_obs(encode_obs_delta(delta))
+                    last_obs = now
+                if now - last_status >= STATUS_EVERY_S:
+                    busy0, t0 = busy_mark
+                    busy = (engine.busy_s - busy0) / max(1e-9, now - t0)
+                    t.put_status(encode_status(WorkerStatus(
+                        busy=min(1.0, max(0.0, busy)), env_steps=engine.env_steps,
+                        rss=_peak_rss_bytes(), envs=engine.num_envs, episodes=counters.episodes,
+                    )))
+                    busy_mark = (engine.busy_s, now)
+                    last_status = now
+        finally:
+            if engine is not None:
+                engine.close()
+    log.info("worker %s exits: %d episodes sent in %d messages", worker_id,
+             counters.episodes, counters.messages_sent)
+    return 0
+
+
+# ====================================================================== processes
+
+
+def _child_main(opts: WorkerOptions, index: int) -> None:
+    _setup_logging(opts.log_level)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda s, f: stop.set())
+    raise SystemExit(run_worker(opts, stop, index))
+
+
+def _setup_logging(level: str) -> None:
+    logging.basicConfig(
+        level=getattr(logging, level.upper(), logging.INFO),
+        format=f"%(asctime)s worker[{os.getpid()}] %(levelname)s %(message)s",
+    )
+
+
+def run(opts: WorkerOptions) -> int:
+    """`dfd-worker`: one process, or `--procs N` spawned processes sharing one noise table."""
+    _setup_logging(opts.log_level)
+    if opts.procs <= 1:
+        stop = threading.Event()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda s, f: stop.set())
+        return run_worker(opts, stop, 0)
+    # spawn, not fork: a fork after a Zenoh session was opened hangs the child
+    ctx = mp.get_context("spawn")
+    procs = [ctx.Process(target=_child_main, args=(opts, i), daemon=False) for i in range(opts.procs)]
+    stopping = threading.Event()
+
+    def forward(signum, frame) -> None:
+        stopping.set()
+        for p in procs:
+            if p.pid is not None and p.exitcode is None:
+                try:
+                    os.kill(p.pid, signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, forward)
+    for p in procs:
+        p.start()
+    codes = []
+    for p in procs:
+        while p.exitcode is None:
+            p.join(timeout=0.5)
+            if stopping.is_set():
+                p.join(timeout=10.0)
+                if p.exitcode is None:
+                    p.kill()
+                    p.join()
+        codes.append(p.exitcode)
+    return 0 if all(c == 0 for c in codes) or stopping.is_set() else 1

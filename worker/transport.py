@@ -1,0 +1,166 @@
+"""The worker's Zenoh session: fetch the run config and θ, put results, stats and status.
+
+Workers run in client mode (peers would form a full mesh through gossip). The θ subscription is a
+callback that only keeps the newest payload (older θ are worthless to a worker that never waits),
+so it always drains; decoding happens on the worker's loop, once per new θ.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import zenoh
+
+from dfd.protocol.codec import ThetaMessage, decode_theta
+from dfd.protocol.errors import ProtocolError
+from dfd.protocol.keys import DISCOVER_CONFIG, Keys
+from dfd.protocol.runconfig import RunConfig, decode_run_config
+from dfd.protocol.zenoh_config import build_config
+
+log = logging.getLogger(__name__)
+
+
+class WorkerTransport:
+    def __init__(self, session: zenoh.Session) -> None:
+        self.session = session
+        self._lock = threading.Lock()
+        self._theta_payload: bytes | None = None
+        self._theta_seq = 0
+        self._ended: set[int] = set()
+        self._decls: list = []
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self.keys: Keys | None = None
+        self.bad_theta = 0
+        self.bad_control = 0
+
+    # --------------------------------------------------------------- discovery and config
+    def discover_run_ids(self, timeout: float = 2.0) -> list[str]:
+        ids = set()
+        for reply in self.session.get(DISCOVER_CONFIG, timeout=timeout):
+            if reply.ok is None:
+                continue
+            try:
+                ids.add(decode_run_config(reply.ok.payload.to_bytes()).run_id)
+            except ProtocolError as exc:
+                log.warning("ignoring a malformed run config from %s: %s", reply.ok.key_expr, exc)
+        return sorted(ids)
+
+    def fetch_config(self, keys: Keys, timeout: float = 2.0) -> RunConfig | None:
+        for reply in self.session.get(keys.config, timeout=timeout):
+            if reply.ok is None:
+                continue
+            try:
+                cfg = decode_run_config(reply.ok.payload.to_bytes())
+            except ProtocolError as exc:
+                log.warning("ignoring a malformed run config: %s", exc)
+                continue
+            if cfg.run_id == keys.run_id:
+                return cfg
+        return None
+
+    def fetch_theta(self, keys: Keys, timeout: float = 2.0) -> ThetaMessage | None:
+        best = None
+        for reply in self.session.get(keys.latest_theta, timeout=timeout):
+            if reply.ok is None:
+                continue
+            try:
+                msg = decode_theta(reply.ok.payload.to_bytes())
+            except ProtocolError as exc:
+                self.bad_theta += 1
+                log.warning("ignoring a malformed θ reply: %s", exc)
+                continue
+            if best is None or msg.update > best.update:
+                best = msg
+        return best
+
+    # --------------------------------------------------------------- subscriptions
+    def attach(self, keys: Keys, worker_id: str) -> None:
+        """Subscribe to θ and control, announce this worker, declare its publishers."""
+        self.keys = keys
+        self._decls += [
+            self.session.declare_subscriber(keys.theta, self._on_theta),
+            self.session.declare_subscriber(keys.control, self._on_control),
+            self.session.liveliness().declare_token(keys.worker(worker_id)),
+        ]
+        block = zenoh.CongestionControl.BLOCK
+        self._pubs["obs"] = self.session.declare_publisher(keys.obs_stats, congestion_control=block)
+        self._pubs["status"] = self.session.declare_publisher(
+            keys.status(worker_id), congestion_control=zenoh.CongestionControl.DROP
+        )
+
+    def _on_theta(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            self._theta_payload = sample.payload.to_bytes()
+            self._theta_seq += 1
+
+    def _on_control(self, sample: zenoh.Sample) -> None:
+        try:
+            obj = json.loads(sample.payload.to_bytes())
+            if obj.get("event") == "end" and isinstance(obj.get("incarnation"), int):
+                with self._lock:
+                    self._ended.add(obj["incarnation"])
+            else:
+                raise ValueError("unknown control message")
+        except (ValueError, AttributeError, UnicodeDecodeError):
+            self.bad_control += 1
+
+    def take_theta(self) -> ThetaMessage | None:
+        """The newest θ received since the last call, decoded; None if none arrived."""
+        with self._lock:
+            payload, self._theta_payload = self._theta_payload, None
+        if payload is None:
+            return None
+        try:
+            return decode_theta(payload)
+        except ProtocolError as exc:
+            self.bad_theta += 1
+            log.warning("ignoring a malformed θ: %s", exc)
+            return None
+
+    def ended(self, incarnation: int) -> bool:
+        with self._lock:
+            return incarnation in self._ended
+
+    # --------------------------------------------------------------- puts
+    def put_results(self, incarnation: int, payload: bytes) -> None:
+        assert self.keys is not None
+        key = self.keys.results_for(incarnation)
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+            self._pubs[key] = pub
+        pub.put(payload)
+
+    def put_obs(self, payload: bytes) -> None:
+        self._pubs["obs"].put(payload)
+
+    def put_status(self, payload: bytes) -> None:
+        self._pubs["status"].put(payload)
+
+    def close(self) -> None:
+        for d in self._decls + list(self._pubs.values()):
+            try:
+                d.undeclare()
+            except Exception:
+                log.debug("undeclare failed", exc_info=True)
+
+
+@contextmanager
+def open_worker_transport(
+    *, mode: str, connect: tuple[str, ...], config_file: Path | None, multicast: bool = False
+) -> Iterator[WorkerTransport]:
+    config = build_config(mode=mode, connect=connect, config_file=config_file, multicast=multicast)
+    session = zenoh.open(config)
+    transport = None
+    try:
+        transport = WorkerTransport(session)
+        yield transport
+    finally:
+        if transport is not None:
+            transport.close()
+        session.close()
