@@ -32,7 +32,7 @@ class LearnerOptions:
     env: str = "Hopper-v5"
     """Gymnasium env id with Box observation and Box action spaces."""
     method: str = "dfd"
-    """Gradient estimator: dfd (reuses delayed results), fd (discards them) or es (Salimans et al.)."""
+    """Gradient estimator: dfd (reuses delayed results), fd (discards them) or es."""
     seed: int = 0
     """Seed of θ's initialisation and of the learner's random state."""
     total_timesteps: int = 50_000_000
@@ -58,7 +58,7 @@ class LearnerOptions:
     run_id: str = ""
     """Name of the run in Zenoh keys (dfd/RUN_ID/...); default: the run dir's name."""
     run_dir: Path | None = None
-    """Directory for metrics.jsonl, summary.json, config.toml and the checkpoint; default runs/RUN_ID."""
+    """Directory for metrics, summary, config and checkpoint; default runs/RUN_ID."""
     listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
     """Zenoh endpoints to listen on, comma separated (tcp/0.0.0.0:7447 to accept other hosts)."""
     connect: tuple[str, ...] = ()
@@ -123,9 +123,17 @@ class LearnerOptions:
             if not cond:
                 raise OptionError(msg)
 
-        need(self.method in METHODS, f"--method must be one of {', '.join(METHODS)}, not {self.method!r}")
-        need(self.optimizer in OPTIMIZERS, f"--optimizer must be adam or sgd, not {self.optimizer!r}")
-        need(self.policy in POLICIES, f"--policy must be one of {', '.join(POLICIES)}, not {self.policy!r}")
+        need(
+            self.method in METHODS,
+            f"--method must be one of {', '.join(METHODS)}, not {self.method!r}",
+        )
+        need(
+            self.optimizer in OPTIMIZERS, f"--optimizer must be adam or sgd, not {self.optimizer!r}"
+        )
+        need(
+            self.policy in POLICIES,
+            f"--policy must be one of {', '.join(POLICIES)}, not {self.policy!r}",
+        )
         need(self.mode in ("peer", "client"), f"--mode must be peer or client, not {self.mode!r}")
         need(self.progress in ("auto", "bar", "log"), "--progress must be auto, bar or log")
         need(self.sigma > 0 and self.sigma < float("inf"), f"--sigma must be > 0, got {self.sigma}")
@@ -135,23 +143,36 @@ class LearnerOptions:
             self.method != "es" or self.batch_size % 2 == 0,
             f"--batch-size must be even for es (antithetic pairs), got {self.batch_size}",
         )
-        need(self.total_timesteps >= 1, f"--total-timesteps must be >= 1, got {self.total_timesteps}")
+        need(
+            self.total_timesteps >= 1, f"--total-timesteps must be >= 1, got {self.total_timesteps}"
+        )
         need(self.max_staleness >= 0, f"--max-staleness must be >= 0, got {self.max_staleness}")
         need(self.eval_episodes >= 0, f"--eval-episodes must be >= 0, got {self.eval_episodes}")
         need(self.eval_every >= 1, f"--eval-every must be >= 1, got {self.eval_every}")
         need(self.local_workers >= 0, f"--local-workers must be >= 0, got {self.local_workers}")
-        need(self.envs_per_worker >= 0, f"--envs-per-worker must be >= 0, got {self.envs_per_worker}")
-        need(self.checkpoint_every >= 1, f"--checkpoint-every must be >= 1, got {self.checkpoint_every}")
+        need(
+            self.envs_per_worker >= 0, f"--envs-per-worker must be >= 0, got {self.envs_per_worker}"
+        )
+        need(
+            self.checkpoint_every >= 1,
+            f"--checkpoint-every must be >= 1, got {self.checkpoint_every}",
+        )
         need(self.noise_size >= 1024, f"--noise-size must be >= 1024, got {self.noise_size}")
         need(self.obs_clip > 0, f"--obs-clip must be > 0, got {self.obs_clip}")
         need(all(h >= 1 for h in self.hidden), f"--hidden sizes must be >= 1, got {self.hidden}")
-        need(bool(self.listen) or bool(self.connect), "give at least one --listen or --connect endpoint")
+        need(
+            bool(self.listen) or bool(self.connect),
+            "give at least one --listen or --connect endpoint",
+        )
         need(
             self.run_id == "" or bool(_RUN_ID_RE.match(self.run_id)),
             f"--run-id must match [A-Za-z0-9_-]{{1,64}}, got {self.run_id!r}",
         )
         if self.zenoh_config is not None:
-            need(Path(self.zenoh_config).is_file(), f"--zenoh-config: no such file {self.zenoh_config}")
+            need(
+                Path(self.zenoh_config).is_file(),
+                f"--zenoh-config: no such file {self.zenoh_config}",
+            )
         if self.local_workers:
             self.local_connect_endpoint  # noqa: B018 - raises OptionError when impossible
         return self

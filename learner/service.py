@@ -110,8 +110,14 @@ class Learner:
         incarnation = secrets.randbits(63)
         cfg = make_run_config(opts, incarnation)
         return cls(
-            opts=opts, spec=spec, noise=noise, run_config=cfg, theta=theta,
-            max_episode_steps=max_episode_steps, incarnation=incarnation, rng=rng,
+            opts=opts,
+            spec=spec,
+            noise=noise,
+            run_config=cfg,
+            theta=theta,
+            max_episode_steps=max_episode_steps,
+            incarnation=incarnation,
+            rng=rng,
         )
 
     # ------------------------------------------------------------------ messages in
@@ -128,7 +134,7 @@ class Learner:
         if incarnation != self.incarnation:
             self._reject(
                 "other_incarnation",
-                f"results for learner incarnation {incarnation}, this learner is {self.incarnation}",
+                f"results for incarnation {incarnation}, this learner is {self.incarnation}",
                 now,
             )
             return
@@ -186,8 +192,13 @@ class Learner:
         """One update from the next batch; returns the metrics fields it produced."""
         batch = self.batcher.take(self.update)
         est = estimate(
-            self.opts.method, batch, theta_u=self.theta, update=self.update,
-            window=self.window, noise=self.noise, sigma=self.opts.sigma,
+            self.opts.method,
+            batch,
+            theta_u=self.theta,
+            update=self.update,
+            window=self.window,
+            noise=self.noise,
+            sigma=self.opts.sigma,
         )
         delta = self.optimizer.step(est.grad)
         self.theta = (self.theta.astype(np.float64) + delta).astype(np.float32)
@@ -221,8 +232,12 @@ class Learner:
     def theta_message(self, workers: int) -> ThetaMessage:
         mean, std = self.obs_snapshot
         return ThetaMessage(
-            incarnation=self.incarnation, update=self.update, theta=self.theta,
-            obs_mean=mean, obs_std=std, obs_clip=self.opts.obs_clip,
+            incarnation=self.incarnation,
+            update=self.update,
+            theta=self.theta,
+            obs_mean=mean,
+            obs_std=std,
+            obs_clip=self.opts.obs_clip,
             eval_quota=self.eval_quota(workers),
         )
 
@@ -287,7 +302,7 @@ class Learner:
         spec = PolicySpec(opts.policy, obs_dim, act_dim, tuple(opts.hidden))
         if state.theta.shape != (spec.num_params,):
             raise StateError(
-                f"checkpoint θ has {state.theta.shape[0]} parameters; the policy has {spec.num_params}"
+                f"checkpoint θ has {state.theta.shape[0]} parameters, the policy {spec.num_params}"
             )
         noise = NoiseTable.shared(opts.noise_seed, opts.noise_size)
         incarnation = secrets.randbits(63)
@@ -297,9 +312,16 @@ class Learner:
         rng = np.random.default_rng()
         rng.bit_generator.state = json.loads(state.rng_state)
         self = cls(
-            opts=opts, spec=spec, noise=noise, run_config=cfg, theta=state.theta.copy(),
-            max_episode_steps=max_steps, incarnation=incarnation, update=state.update,
-            wall_s_before=state.wall_s, rng=rng,
+            opts=opts,
+            spec=spec,
+            noise=noise,
+            run_config=cfg,
+            theta=state.theta.copy(),
+            max_episode_steps=max_steps,
+            incarnation=incarnation,
+            update=state.update,
+            wall_s_before=state.wall_s,
+            rng=rng,
         )
         self.optimizer.load_state_dict(state.optimizer_state)
         self.window = ThetaWindow(opts.max_staleness)
@@ -309,7 +331,7 @@ class Learner:
         self.batcher.restore(state.pending, state.counters, state.timesteps)
         for k, v in state.counters.items():
             if k.startswith("rejected_"):
-                self.rejected[k[len("rejected_"):]] = int(v)
+                self.rejected[k[len("rejected_") :]] = int(v)
         extra = json.loads(state.config) if state.config else {}
         self.eval_history = [tuple(x) for x in extra.get("eval_history", [])]
         self.update_timesteps = {int(k): v for k, v in extra.get("update_timesteps", {}).items()}
@@ -369,7 +391,9 @@ def _env_facts(env_id: str) -> tuple[int, int, int | None]:
 def serve(opts: LearnerOptions, *, stop: threading.Event | None = None) -> int:
     """Run the learner until the budget is spent or it is told to stop. Returns an exit code."""
     if not logging.getLogger().handlers:
-        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+        logging.basicConfig(
+            level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s"
+        )
     run_dir = opts.resolved_run_dir
     run_dir.mkdir(parents=True, exist_ok=True)
     ckpt = run_dir / CHECKPOINT
@@ -404,21 +428,30 @@ def serve(opts: LearnerOptions, *, stop: threading.Event | None = None) -> int:
     old_handlers = {}
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
-            old_handlers[sig] = signal.signal(sig, lambda s, f: stop_flag.set(signal.Signals(s).name))
+            old_handlers[sig] = signal.signal(
+                sig, lambda s, f: stop_flag.set(signal.Signals(s).name)
+            )
 
     from dfd.learner.transport import OBS, RESULTS, STATUS, open_learner_transport
 
     workers_proc: subprocess.Popen | None = None
     try:
         with open_learner_transport(
-            keys, mode=opts.mode, listen=opts.listen, connect=opts.connect,
-            config_file=opts.zenoh_config, multicast=opts.multicast,
+            keys,
+            mode=opts.mode,
+            listen=opts.listen,
+            connect=opts.connect,
+            config_file=opts.zenoh_config,
+            multicast=opts.multicast,
         ) as transport:
             transport.set_config(encode_run_config(learner.run_config))
             transport.publish_theta(encode_theta(learner.theta_message(transport.worker_count)))
             log.info(
                 "run %s: %s on %s, d=%d, listening on %s",
-                keys.run_id, opts.method, opts.env, learner.spec.num_params,
+                keys.run_id,
+                opts.method,
+                opts.env,
+                learner.spec.num_params,
                 ",".join(opts.listen) or "-",
             )
             if opts.local_workers:
@@ -486,7 +519,8 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
                     "workers": workers,
                     "worker_busy_fraction": (
                         float(np.mean(list(learner.worker_busy.values())))
-                        if learner.worker_busy else None
+                        if learner.worker_busy
+                        else None
                     ),
                 }
                 pending_eval = None
@@ -500,8 +534,12 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
         wall = learner.wall_s_before + time.monotonic() - t0
         progress.close()
         for u, mean, _n in learner.completed_evals():
-            metrics.write(json.dumps({"update": learner.update, "eval_update": u,
-                                      "eval_return": mean, "final": True}) + "\n")
+            metrics.write(
+                json.dumps(
+                    {"update": learner.update, "eval_update": u, "eval_return": mean, "final": True}
+                )
+                + "\n"
+            )
     save_state(run_dir / CHECKPOINT, learner.to_state(wall))
     summary = {
         "env": opts.env,
@@ -524,8 +562,12 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
     os.replace(tmp, run_dir / SUMMARY)
     log.info(
         "run %s ended (%s): %d updates, %d timesteps, %.0f env steps/s, final eval %s",
-        learner.run_config.run_id, stop.reason, learner.update, summary["timesteps"],
-        summary["env_steps_per_s"], summary["final_eval_return"],
+        learner.run_config.run_id,
+        stop.reason,
+        learner.update,
+        summary["timesteps"],
+        summary["env_steps_per_s"],
+        summary["final_eval_return"],
     )
 
 
@@ -573,10 +615,15 @@ class _Progress:
 def _spawn_local_workers(opts: LearnerOptions, run_id: str) -> subprocess.Popen:
     """Start `dfd-worker --procs N` on this host (a separate program: learner never imports it)."""
     cmd = [
-        sys.executable, "-m", "dfd.worker",
-        "--connect", opts.local_connect_endpoint,
-        "--run-id", run_id,
-        "--procs", str(opts.local_workers),
+        sys.executable,
+        "-m",
+        "dfd.worker",
+        "--connect",
+        opts.local_connect_endpoint,
+        "--run-id",
+        run_id,
+        "--procs",
+        str(opts.local_workers),
     ]
     if opts.envs_per_worker:
         cmd += ["--envs-per-proc", str(opts.envs_per_worker)]

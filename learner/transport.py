@@ -85,7 +85,9 @@ class LearnerTransport:
             session.declare_subscriber(keys.status_all, self._on_status),
             session.declare_queryable(keys.config, self._on_config_query),
             session.declare_queryable(keys.latest_theta, self._on_theta_query),
-            session.liveliness().declare_subscriber(keys.workers, self._on_liveliness, history=True),
+            session.liveliness().declare_subscriber(
+                keys.workers, self._on_liveliness, history=True
+            ),
         ]
 
     # --------------------------------------------------------------- callbacks (Zenoh threads)

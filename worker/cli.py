@@ -11,6 +11,8 @@ from dfd.worker.options import WorkerOptionError, WorkerOptions
 
 app = typer.Typer(add_completion=False, help=__doc__)
 _D = WorkerOptions()
+
+
 def _doc(name: str) -> str:
     import ast
     import inspect
@@ -24,8 +26,9 @@ def _doc(name: str) -> str:
 
 
 def _opt(name: str, **kw: Any) -> Any:
-    return typer.Option("--" + name.replace("_", "-"), help=_doc(name),
-                        envvar="DFD_" + name.upper(), **kw)
+    return typer.Option(
+        "--" + name.replace("_", "-"), help=_doc(name), envvar="DFD_" + name.upper(), **kw
+    )
 
 
 @app.command()
@@ -40,12 +43,18 @@ def work(
     wait_s: Annotated[float, _opt("wait_s")] = _D.wait_s,
     log_level: Annotated[str, _opt("log_level")] = _D.log_level,
 ) -> None:
-    """Run episodes for a dfd learner: fetches the run config and θ, sends one record per episode."""
+    """Run episodes for a dfd learner; one record per episode goes back to it."""
     try:
         opts = WorkerOptions(
             connect=tuple(e.strip() for e in connect.split(",") if e.strip()),
-            run_id=run_id, procs=procs, envs_per_proc=envs_per_proc, mode=mode,
-            zenoh_config=zenoh_config, seed=seed, wait_s=wait_s, log_level=log_level,
+            run_id=run_id,
+            procs=procs,
+            envs_per_proc=envs_per_proc,
+            mode=mode,
+            zenoh_config=zenoh_config,
+            seed=seed,
+            wait_s=wait_s,
+            log_level=log_level,
         ).validate()
     except WorkerOptionError as exc:
         typer.echo(f"dfd-worker: error: {exc}", err=True)

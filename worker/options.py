@@ -43,12 +43,16 @@ class WorkerOptions:
         if self.wait_s < 0:
             raise WorkerOptionError(f"--wait-s must be >= 0, got {self.wait_s}")
         if self.log_level.lower() not in ("debug", "info", "warning", "error"):
-            raise WorkerOptionError(f"--log-level must be debug, info, warning or error")
+            raise WorkerOptionError("--log-level must be debug, info, warning or error")
         if self.zenoh_config is not None and not Path(self.zenoh_config).is_file():
             raise WorkerOptionError(f"--zenoh-config: no such file {self.zenoh_config}")
         for ep in self.connect:
             proto, sep, addr = ep.partition("/")
-            if not sep or not addr or proto not in ("tcp", "tls", "udp", "quic", "ws", "unixsock-stream"):
+            if (
+                not sep
+                or not addr
+                or proto not in ("tcp", "tls", "udp", "quic", "ws", "unixsock-stream")
+            ):
                 raise WorkerOptionError(
                     f"--connect {ep!r} is not a Zenoh endpoint; write it as tcp/HOST:PORT"
                 )

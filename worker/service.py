@@ -37,7 +37,7 @@ STATUS_EVERY_S = 2.0
 STEPS_PER_CALL = 200
 
 
-class WorkerStopped(Exception):
+class WorkerStopError(Exception):
     """The worker was told to stop before it could start working."""
 
 
@@ -67,19 +67,21 @@ def _wait_for_run(t: WorkerTransport, opts: WorkerOptions, stop: threading.Event
             if len(ids) == 1:
                 return Keys(ids[0])
             if len(ids) > 1:
-                raise WorkerStopped(
+                raise WorkerStopError(
                     f"several runs answer at {','.join(opts.connect)}: {', '.join(ids)}; "
                     "choose one with --run-id"
                 )
         waited = time.monotonic() - t0
         if opts.wait_s and waited > opts.wait_s:
-            raise WorkerStopped(f"no learner answered at {','.join(opts.connect)} in {opts.wait_s:g} s")
+            raise WorkerStopError(
+                f"no learner answered at {','.join(opts.connect)} in {opts.wait_s:g} s"
+            )
         if waited - last_msg >= 10.0:
             last_msg = waited
             what = f"run {opts.run_id!r}" if opts.run_id else "a run"
             log.warning("waiting for the learner of %s at %s ...", what, ",".join(opts.connect))
         stop.wait(0.5)
-    raise WorkerStopped("stopped while waiting for the learner")
+    raise WorkerStopError("stopped while waiting for the learner")
 
 
 def _build_engine(cfg: RunConfig, noise: NoiseTable, opts: WorkerOptions, seed: int) -> Engine:
@@ -87,13 +89,19 @@ def _build_engine(cfg: RunConfig, noise: NoiseTable, opts: WorkerOptions, seed: 
 
     env = gym.make(cfg.env_id, **cfg.env_kwargs)
     try:
-        spec = PolicySpec.from_spaces(cfg.policy_kind, env.observation_space, env.action_space,
-                                      tuple(cfg.hidden))
+        spec = PolicySpec.from_spaces(
+            cfg.policy_kind, env.observation_space, env.action_space, tuple(cfg.hidden)
+        )
     finally:
         env.close()
     return Engine(
-        env_id=cfg.env_id, env_kwargs=dict(cfg.env_kwargs), spec=spec, noise=noise,
-        sigma=cfg.sigma, num_envs=opts.envs_per_proc or DEFAULT_ENVS_PER_PROC, seed=seed,
+        env_id=cfg.env_id,
+        env_kwargs=dict(cfg.env_kwargs),
+        spec=spec,
+        noise=noise,
+        sigma=cfg.sigma,
+        num_envs=opts.envs_per_proc or DEFAULT_ENVS_PER_PROC,
+        seed=seed,
         antithetic=cfg.method == "es",
     )
 
@@ -108,7 +116,7 @@ def run_worker(opts: WorkerOptions, stop: threading.Event, index: int = 0) -> in
     ) as t:
         try:
             keys = _wait_for_run(t, opts, stop)
-        except WorkerStopped as exc:
+        except WorkerStopError as exc:
             if stop.is_set():
                 return 0
             log.error("%s", exc)
@@ -138,16 +146,27 @@ def run_worker(opts: WorkerOptions, stop: threading.Event, index: int = 0) -> in
                     if engine is not None:
                         counters.abandoned_incarnations += 1
                         engine.close()
-                        log.info("learner restarted (incarnation %d): abandoning episodes in flight",
-                                 msg.incarnation)
+                        log.info(
+                            "learner restarted (incarnation %d): abandoning episodes in flight",
+                            msg.incarnation,
+                        )
                     cfg = new_cfg
-                    if noise is None or (noise.seed, noise.size) != (cfg.noise_seed, cfg.noise_size):
+                    if noise is None or (noise.seed, noise.size) != (
+                        cfg.noise_seed,
+                        cfg.noise_size,
+                    ):
                         noise = NoiseTable.shared(cfg.noise_seed, cfg.noise_size)
                     engine = _build_engine(cfg, noise, opts, seed)
                     theta_inc, theta_update = msg.incarnation, -1
                     busy_mark = (engine.busy_s, time.monotonic())
-                    log.info("worker %s on run %s: %s, %s, %d envs", worker_id, keys.run_id,
-                             cfg.env_id, cfg.method, engine.num_envs)
+                    log.info(
+                        "worker %s on run %s: %s, %s, %d envs",
+                        worker_id,
+                        keys.run_id,
+                        cfg.env_id,
+                        cfg.method,
+                        engine.num_envs,
+                    )
                 if msg is not None and msg.update > theta_update:
                     engine.set_theta(msg)
                     theta_update = msg.update
@@ -170,17 +189,28 @@ def run_worker(opts: WorkerOptions, stop: threading.Event, index: int = 0) -> in
                 if now - last_status >= STATUS_EVERY_S:
                     busy0, t0 = busy_mark
                     busy = (engine.busy_s - busy0) / max(1e-9, now - t0)
-                    t.put_status(encode_status(WorkerStatus(
-                        busy=min(1.0, max(0.0, busy)), env_steps=engine.env_steps,
-                        rss=_peak_rss_bytes(), envs=engine.num_envs, episodes=counters.episodes,
-                    )))
+                    t.put_status(
+                        encode_status(
+                            WorkerStatus(
+                                busy=min(1.0, max(0.0, busy)),
+                                env_steps=engine.env_steps,
+                                rss=_peak_rss_bytes(),
+                                envs=engine.num_envs,
+                                episodes=counters.episodes,
+                            )
+                        )
+                    )
                     busy_mark = (engine.busy_s, now)
                     last_status = now
         finally:
             if engine is not None:
                 engine.close()
-    log.info("worker %s exits: %d episodes sent in %d messages", worker_id,
-             counters.episodes, counters.messages_sent)
+    log.info(
+        "worker %s exits: %d episodes sent in %d messages",
+        worker_id,
+        counters.episodes,
+        counters.messages_sent,
+    )
     return 0
 
 
@@ -212,7 +242,9 @@ def run(opts: WorkerOptions) -> int:
         return run_worker(opts, stop, 0)
     # spawn, not fork: a fork after a Zenoh session was opened hangs the child
     ctx = mp.get_context("spawn")
-    procs = [ctx.Process(target=_child_main, args=(opts, i), daemon=False) for i in range(opts.procs)]
+    procs = [
+        ctx.Process(target=_child_main, args=(opts, i), daemon=False) for i in range(opts.procs)
+    ]
     stopping = threading.Event()
 
     def forward(signum, frame) -> None:

@@ -132,7 +132,9 @@ class WorkerTransport:
         key = self.keys.results_for(incarnation)
         pub = self._pubs.get(key)
         if pub is None:
-            pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+            pub = self.session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK
+            )
             self._pubs[key] = pub
         pub.put(payload)
 
