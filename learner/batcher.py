@@ -1,0 +1,424 @@
+"""Batch formation, the window of past θ and evaluation returns (paper Section 3.2 and appendix).
+
+The learner accepts results until there are at least N; any beyond N go back to the buffer for
+the next update (appendix, Algorithmic Details). Results are used in arrival order. Every result
+gets exactly one `Verdict`, which can change once while it waits (a pending result whose θ falls
+out of the window becomes STALE_DROPPED; for fd/es one that becomes delayed is DISCARDED; the
+oldest beyond `max_pending` become OVERFLOW_DROPPED). Counters record every fate, never a silent
+drop. Timesteps of every result except evaluations and rejected futures count in the budget: they
+were spent on the environment whether or not the gradient used them (the paper's FD accounting).
+
+Default window, DEFAULT_MAX_STALENESS = 20. A result arrives about one episode after its θ was
+broadcast, and in one mean episode duration a cluster running E episodes at once completes about
+E/N updates, so an episode c times the mean length comes back stale by about c·E/N updates, plus
+whatever θ propagation and the learner's own update time add: well under one update for 4
+concurrent episodes at N = 40, about 16 for a 10× slow episode among 64 at N = 40. The paper's
+Fig. 2 studies delays of up to 8 updates; 20 covers that with margin, while older results are
+perturbations of a θ so far from θ_u that ν dominates λ and says little about ∇R(θ_u). The
+authors' own code kept 100 past θ (its CLI used 10). Memory is (max_staleness + 1)·d·4 bytes:
+0.5 MB at d = 6k, 84 MB at d = 10⁶.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Iterable, Iterator, Mapping
+from enum import Enum
+
+import numpy as np
+
+from dfd.learner.estimators import METHODS
+from dfd.protocol.records import Result
+
+DEFAULT_MAX_STALENESS = 20
+DEFAULT_PENDING_FACTOR = 64
+"""max_pending defaults to this many batches."""
+DEFAULT_EVAL_UPDATES = 64
+"""Distinct updates whose evaluation returns are tracked at once."""
+DEFAULT_EVAL_EPISODES = 1024
+"""Evaluation returns kept per update."""
+
+
+class ThetaWindow:
+    """The float32 θ_u of the last `max_staleness + 1` updates, exactly as broadcast.
+
+    Holds every u with newest − u <= max_staleness; updates are pushed in increasing order.
+    Stored arrays are private read-only copies.
+    """
+
+    def __init__(self, max_staleness: int = DEFAULT_MAX_STALENESS) -> None:
+        if max_staleness < 0:
+            raise ValueError(f"max_staleness must be >= 0, got {max_staleness}")
+        self._max_staleness = int(max_staleness)
+        self._thetas: dict[int, np.ndarray] = {}
+
+    @property
+    def max_staleness(self) -> int:
+        return self._max_staleness
+
+    @property
+    def oldest(self) -> int | None:
+        return next(iter(self._thetas), None)
+
+    @property
+    def newest(self) -> int | None:
+        return next(reversed(self._thetas), None)
+
+    @property
+    def dim(self) -> int | None:
+        newest = self.newest
+        return None if newest is None else self._thetas[newest].shape[0]
+
+    def push(self, update: int, theta: np.ndarray) -> None:
+        theta = np.asarray(theta)
+        if theta.ndim != 1 or theta.dtype != np.float32:
+            raise ValueError(
+                f"θ must be a float32 vector, got {theta.dtype} of shape {theta.shape}"
+            )
+        newest = self.newest
+        if newest is not None and update <= newest:
+            raise ValueError(f"update {update} pushed after update {newest}")
+        if update < 0:
+            raise ValueError(f"update must be >= 0, got {update}")
+        dim = self.dim
+        if dim is not None and theta.shape[0] != dim:
+            raise ValueError(f"θ has {theta.shape[0]} entries, the window holds {dim}")
+        if not np.all(np.isfinite(theta)):
+            raise ValueError(f"θ of update {update} is not finite")
+        stored = theta.copy()
+        stored.flags.writeable = False
+        self._thetas[int(update)] = stored
+        while self._thetas and next(iter(self._thetas)) < update - self._max_staleness:
+            del self._thetas[next(iter(self._thetas))]
+
+    def get(self, update: int) -> np.ndarray:
+        """θ of `update`, read-only; KeyError if it is not in the window."""
+        try:
+            return self._thetas[update]
+        except KeyError:
+            raise KeyError(
+                f"update {update} is not in the window [{self.oldest}, {self.newest}]"
+            ) from None
+
+    def __contains__(self, update: object) -> bool:
+        return update in self._thetas
+
+    def __len__(self) -> int:
+        return len(self._thetas)
+
+    def updates(self) -> list[int]:
+        """The updates held, oldest first."""
+        return list(self._thetas)
+
+    def __iter__(self) -> Iterator[tuple[int, np.ndarray]]:
+        """(u, θ_u) from oldest to newest."""
+        return iter(list(self._thetas.items()))
+
+    def to_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """(updates int64 (K,), θ rows float32 (K, d)) for a checkpoint."""
+        updates = np.fromiter(self._thetas, dtype=np.int64, count=len(self._thetas))
+        if not self._thetas:
+            return updates, np.zeros((0, 0), dtype=np.float32)
+        return updates, np.stack(list(self._thetas.values()))
+
+    @classmethod
+    def from_arrays(
+        cls, max_staleness: int, updates: np.ndarray, thetas: np.ndarray
+    ) -> ThetaWindow:
+        updates = np.asarray(updates)
+        thetas = np.asarray(thetas)
+        if updates.ndim != 1 or thetas.ndim != 2 or thetas.shape[0] != updates.shape[0]:
+            raise ValueError(
+                f"window arrays disagree: updates {updates.shape}, θ rows {thetas.shape}"
+            )
+        window = cls(max_staleness)
+        for u, theta in zip(updates.tolist(), thetas, strict=True):
+            window.push(u, theta)
+        return window
+
+
+class Verdict(Enum):
+    """The fate of one result at the learner."""
+
+    ACCEPTED = "accepted"
+    """Pending, or used in a batch."""
+    EVALUATION = "evaluation"
+    """An evaluation episode on θ_u itself (seed None); the caller hands it to an EvalTracker."""
+    STALE_DROPPED = "stale_dropped"
+    """Its θ is older than the window."""
+    FUTURE_REJECTED = "future_rejected"
+    """Claims an update the learner has not produced."""
+    DISCARDED = "discarded"
+    """fd/es only: a perturbation of an earlier θ."""
+    OVERFLOW_DROPPED = "overflow_dropped"
+    """The oldest pending result, dropped because the learner fell behind."""
+
+
+BUDGET_VERDICTS = frozenset(
+    {Verdict.ACCEPTED, Verdict.STALE_DROPPED, Verdict.DISCARDED, Verdict.OVERFLOW_DROPPED}
+)
+"""Verdicts whose timesteps count in the run's timestep budget."""
+
+
+class EvalTracker:
+    """Evaluation returns (episodes on θ_u itself, seed None) collected per update.
+
+    The service asks for θ_u to be evaluated, and reports the mean return once enough episodes
+    arrived (`pop_complete`). Memory is bounded: at most `max_updates` updates are tracked (the
+    oldest is dropped first) and at most `max_episodes` returns are kept per update; every
+    return not kept is counted in `dropped`. Once an update has been popped, later evaluations
+    of it are counted in `late` and ignored, so each update is reported once.
+    """
+
+    def __init__(
+        self, max_updates: int = DEFAULT_EVAL_UPDATES, max_episodes: int = DEFAULT_EVAL_EPISODES
+    ) -> None:
+        if max_updates < 1 or max_episodes < 1:
+            raise ValueError("max_updates and max_episodes must be >= 1")
+        self.max_updates = max_updates
+        self.max_episodes = max_episodes
+        self._returns: dict[int, list[float]] = {}
+        self._closed: deque[int] = deque(maxlen=max_updates)
+        self.dropped = 0
+        self.late = 0
+
+    def add(self, result: Result) -> int:
+        """Record an evaluation; returns the episodes now kept for its update (0 if not kept)."""
+        if result.seed is not None:
+            raise ValueError("EvalTracker takes evaluation records (seed None) only")
+        u = result.update
+        if u in self._closed:
+            self.late += 1
+            return 0
+        returns = self._returns.get(u)
+        if returns is None:
+            if len(self._returns) >= self.max_updates:
+                oldest = min(self._returns)
+                if u < oldest:
+                    self.dropped += 1
+                    return 0
+                self.dropped += len(self._returns.pop(oldest))
+                self._closed.append(oldest)
+            returns = self._returns[u] = []
+        if len(returns) >= self.max_episodes:
+            self.dropped += 1
+            return len(returns)
+        returns.append(float(result.reward))
+        return len(returns)
+
+    def episodes(self, update: int) -> int:
+        return len(self._returns.get(update, ()))
+
+    def updates(self) -> list[int]:
+        return sorted(self._returns)
+
+    def returns(self, update: int) -> list[float]:
+        return list(self._returns.get(update, ()))
+
+    def pop_complete(
+        self, episodes: int, current_update: int, max_age: int = DEFAULT_MAX_STALENESS
+    ) -> list[tuple[int, list[float]]]:
+        """(update, returns) for every update with at least `episodes` returns, and for every
+        update older than current_update − max_age whatever it has (its missing episodes are
+        not coming); oldest first, removed from the tracker."""
+        done = [
+            u
+            for u in sorted(self._returns)
+            if len(self._returns[u]) >= episodes or current_update - u > max_age
+        ]
+        out = []
+        for u in done:
+            out.append((u, self._returns.pop(u)))
+            self._closed.append(u)
+        return out
+
+
+class Batcher:
+    """Collects results into batches of exactly `batch_size` for the estimator of `method`.
+
+    Pure bookkeeping: the caller passes the learner's current update to every call, which must
+    never decrease.
+    """
+
+    def __init__(
+        self,
+        batch_size: int,
+        max_staleness: int = DEFAULT_MAX_STALENESS,
+        method: str = "dfd",
+        max_pending: int | None = None,
+    ) -> None:
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if max_staleness < 0:
+            raise ValueError(f"max_staleness must be >= 0, got {max_staleness}")
+        if method not in METHODS:
+            raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
+        if max_pending is None:
+            max_pending = DEFAULT_PENDING_FACTOR * batch_size
+        if max_pending < batch_size:
+            raise ValueError(f"max_pending ({max_pending}) must be >= batch_size ({batch_size})")
+        self.batch_size = batch_size
+        self.max_staleness = max_staleness
+        self.method = method
+        self.max_pending = max_pending
+        self._pending: deque[Result] = deque()
+        self._current = 0
+        self._counts = dict.fromkeys(Verdict, 0)
+        self._timesteps = dict.fromkeys(Verdict, 0)
+        self.batches = 0
+        """Batches taken."""
+        self.taken = 0
+        """Results handed out in batches."""
+
+    # -- arrivals ---------------------------------------------------------------------------
+
+    def add(self, result: Result, current_update: int) -> Verdict:
+        self._advance(current_update)
+        if result.update > current_update:
+            verdict = Verdict.FUTURE_REJECTED
+        elif result.seed is None:
+            verdict = Verdict.EVALUATION
+        else:
+            verdict = self._fate(result)
+            if verdict is Verdict.ACCEPTED:
+                self._pending.append(result)
+        self._count(verdict, result)
+        while len(self._pending) > self.max_pending:
+            self._move(self._pending.popleft(), Verdict.OVERFLOW_DROPPED)
+        return verdict
+
+    def ready(self) -> bool:
+        """Whether a batch can be taken at the last update seen."""
+        return len(self._pending) >= self.batch_size
+
+    def take(self, current_update: int) -> list[Result]:
+        """Exactly `batch_size` results in arrival order; the rest stay for the next update."""
+        self._advance(current_update)
+        if len(self._pending) < self.batch_size:
+            raise RuntimeError(
+                f"batch not ready: {len(self._pending)} of {self.batch_size} results pending"
+            )
+        batch = [self._pending.popleft() for _ in range(self.batch_size)]
+        self.batches += 1
+        self.taken += len(batch)
+        return batch
+
+    # -- counters ---------------------------------------------------------------------------
+
+    @property
+    def current_update(self) -> int:
+        return self._current
+
+    @property
+    def counts(self) -> dict[Verdict, int]:
+        """Results per verdict; every result added is counted under exactly one."""
+        return dict(self._counts)
+
+    @property
+    def timesteps(self) -> dict[Verdict, int]:
+        return dict(self._timesteps)
+
+    @property
+    def discarded_total(self) -> int:
+        """Results not used for a gradient although their timesteps count in the budget."""
+        return sum(self._counts[v] for v in BUDGET_VERDICTS - {Verdict.ACCEPTED})
+
+    @property
+    def budget_timesteps(self) -> int:
+        """Timesteps that count in the run's budget (BUDGET_VERDICTS)."""
+        return sum(self._timesteps[v] for v in BUDGET_VERDICTS)
+
+    def counters(self) -> dict[str, int]:
+        """Flat counters for logs and checkpoints."""
+        out: dict[str, int] = {}
+        for v in Verdict:
+            out[v.value] = self._counts[v]
+            out[f"{v.value}_timesteps"] = self._timesteps[v]
+        out["batches"] = self.batches
+        out["taken"] = self.taken
+        return out
+
+    def load_counters(self, counters: Mapping[str, int]) -> None:
+        """Restore counters written by `counters()` (missing keys are 0)."""
+        known = set(self.counters())
+        unknown = set(counters) - known
+        if unknown:
+            raise ValueError(f"unknown batcher counters: {sorted(unknown)}")
+        for name, value in counters.items():
+            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                raise ValueError(f"counter {name!r} must be a non-negative int, got {value!r}")
+        get = counters.get
+        for v in Verdict:
+            self._counts[v] = get(v.value, 0)
+            self._timesteps[v] = get(f"{v.value}_timesteps", 0)
+        self.batches = get("batches", 0)
+        self.taken = get("taken", 0)
+
+    # -- checkpointing ----------------------------------------------------------------------
+
+    def pending_results(self) -> list[Result]:
+        """The pending results in arrival order."""
+        return list(self._pending)
+
+    def restore(
+        self,
+        pending: Iterable[Result],
+        counters: Mapping[str, int] | None = None,
+        timesteps: int | None = None,
+    ) -> None:
+        """Resume from a checkpoint: its pending results (arrival order) and `counters()`.
+
+        `timesteps`, if given, is the checkpoint's budget and must equal the restored
+        `budget_timesteps`. Pending results whose θ has left the window are dropped at the
+        next `add`/`take`, like any other.
+        """
+        pending = list(pending)
+        for r in pending:
+            if r.seed is None:
+                raise ValueError("pending results cannot be evaluation records")
+        if len(pending) > self.max_pending:
+            raise ValueError(
+                f"{len(pending)} pending results exceed max_pending {self.max_pending}"
+            )
+        if counters is not None:
+            self.load_counters(counters)
+        if timesteps is not None and timesteps != self.budget_timesteps:
+            raise ValueError(
+                f"checkpoint budget of {timesteps} timesteps disagrees with its counters "
+                f"({self.budget_timesteps})"
+            )
+        self._pending = deque(pending)
+
+    # -- internals --------------------------------------------------------------------------
+
+    def _fate(self, result: Result) -> Verdict:
+        staleness = self._current - result.update
+        if staleness > self.max_staleness:
+            return Verdict.STALE_DROPPED
+        if staleness > 0 and self.method != "dfd":
+            return Verdict.DISCARDED
+        return Verdict.ACCEPTED
+
+    def _advance(self, current_update: int) -> None:
+        if current_update < self._current:
+            raise ValueError(f"current update went back from {self._current} to {current_update}")
+        if current_update == self._current:
+            return
+        self._current = current_update
+        kept: deque[Result] = deque()
+        for r in self._pending:
+            fate = self._fate(r)
+            if fate is Verdict.ACCEPTED:
+                kept.append(r)
+            else:
+                self._move(r, fate)
+        self._pending = kept
+
+    def _count(self, verdict: Verdict, result: Result) -> None:
+        self._counts[verdict] += 1
+        self._timesteps[verdict] += result.length
+
+    def _move(self, result: Result, verdict: Verdict) -> None:
+        self._counts[Verdict.ACCEPTED] -= 1
+        self._timesteps[Verdict.ACCEPTED] -= result.length
+        self._count(verdict, result)

@@ -1,0 +1,322 @@
+"""Gradient estimators: delayed finite differences (DFD), finite differences (FD) and ES.
+
+DFD is the paper's eq. (our_gradient_approximator). A result evaluated on
+α_i = θ_{u_i} + σ s_i ε_i is read as a perturbation of the current θ_u biased by
+ν_i = θ_u − θ_{u_i} (Section 3.1):
+
+    λ_i = σ s_i ε_i − ν_i = σ s_i ε_i + θ_{u_i} − θ_u
+    g   = (1/N) Σ_i (R̃_i − R̃_ref) λ_i / ‖λ_i‖²
+
+with s_i ∈ {+1, −1} the sign carried by the signed noise seed. Rewards are standardized per
+batch (Algorithm 1; population standard deviation) and R̃_ref, the estimate of R(θ_u) on the
+same scale, is the mean standardized reward of the perturbations of θ_u itself when they make up
+at least 20% of the batch, otherwise the mean of the whole batch, which is 0 (appendix,
+eq. average_calculation). A batch whose rewards are all equal carries no information and gives a
+zero gradient.
+
+FD is the same estimator with every result of u_i ≠ u discarded (the paper's FD baseline); the
+discarded results' timesteps still count in the budget, so they are reported.
+
+ES is Salimans et al. (2017): antithetic perturbations ±σε (the sign again from the seed),
+centered-rank fitness shaping F_i ∈ [−0.5, 0.5] over the batch and g = 1/(σN) Σ_i F_i s_i ε_i, with
+results of u_i ≠ u discarded. Tied rewards share their average rank, so equal rewards get equal
+fitness; without ties this is exactly OpenAI's centered ranks.
+
+No N×d λ matrix is formed. With ε_i read from the shared noise table, all results of one update
+share one ν_k, so ‖λ_i‖² = σ²‖ε_i‖² − 2σ s_i ε_i·ν_k + ‖ν_k‖² and
+
+    g = (σ/N) Σ_i w_i s_i ε_i − (1/N) Σ_k (Σ_{i∈k} w_i) ν_k,     w_i = (R̃_i − R̃_ref) / ‖λ_i‖²
+
+computed in float64 over row chunks of ε (ES is the case ν = 0, w_i = F_i/σ²). Every estimate
+thus has the form g = (1/N) Σ_i w_i λ_i, and the per-result w_i, ‖λ_i‖² and ⟨λ_i, ν_i⟩ are
+returned for diagnostics (the paper's Section 4 bias: E⟨λ_i, ν_i⟩ = −‖ν_i‖²).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from fractions import Fraction
+from typing import TYPE_CHECKING, Protocol
+
+import numpy as np
+
+from dfd.protocol.records import Result, split_seed
+
+if TYPE_CHECKING:
+    from dfd.learner.batcher import ThetaWindow
+
+METHODS = ("dfd", "fd", "es")
+
+# R(θ_u) is taken from the perturbations of θ_u when they are at least this share of the batch
+# (paper appendix, eq. average_calculation); a Fraction so that e.g. 3 of 15 compares exactly.
+REF_MIN_FRACTION = Fraction(1, 5)
+
+# float64 elements of ε gathered at once (16 MiB): bounds memory at large d or N.
+CHUNK_ELEMENTS = 1 << 21
+
+
+class NoiseSource(Protocol):
+    """What the estimators need of the shared noise table (dfd.protocol.noise.NoiseTable)."""
+
+    @property
+    def size(self) -> int: ...
+
+    def get(self, offset: int, dim: int) -> np.ndarray: ...
+
+
+@dataclass(frozen=True, eq=False)
+class Estimate:
+    """A gradient estimate for θ_u and what went into it.
+
+    The per-result arrays (`*_n`) follow the order of the used results and satisfy
+    grad = (1/used) Σ_i weights_n[i] λ_i.
+    """
+
+    method: str
+    update: int
+    grad: np.ndarray
+    """float64 (d,): the ascent direction."""
+    used: int
+    """Results that entered the estimate."""
+    discarded: int
+    """Results of u_i ≠ u dropped by fd/es (their timesteps still count in the budget)."""
+    delayed: int
+    """Used results with u_i < u (dfd only)."""
+    delayed_fraction: float
+    mean_staleness: float
+    """Mean of u − u_i over the used results."""
+    max_staleness: int
+    r_ref: float
+    """R̃_ref on the standardized scale (0.0 for es, whose ranks are centered)."""
+    r_ref_from_current: bool
+    """Whether R̃_ref came from the perturbations of θ_u (>= 20% of the batch)."""
+    reward_mean: float
+    """Mean raw reward of the used results."""
+    reward_std: float
+    """Population standard deviation of the used results' raw rewards."""
+    zero_variance: bool
+    """All used rewards were equal (or nothing was used): the gradient is zero."""
+    timesteps_used: int
+    timesteps_discarded: int
+    weights_n: np.ndarray
+    lambda_sq_n: np.ndarray
+    """‖λ_i‖²."""
+    lambda_dot_nu_n: np.ndarray
+    """⟨λ_i, ν_i⟩ with ν_i = θ_u − θ_{u_i} (0 for perturbations of θ_u)."""
+
+    @property
+    def grad_norm(self) -> float:
+        return float(np.linalg.norm(self.grad))
+
+
+def centered_ranks(x_n: np.ndarray) -> np.ndarray:
+    """Ranks of x mapped linearly onto [−0.5, 0.5]; ties share their average rank.
+
+    Fewer than two values carry no ordering and get fitness 0.
+    """
+    x_n = np.asarray(x_n, dtype=np.float64)
+    n = x_n.size
+    if n < 2:
+        return np.zeros(n)
+    order = np.argsort(x_n, kind="stable")
+    x_sorted = x_n[order]
+    new_value = np.empty(n, dtype=bool)
+    new_value[0] = True
+    np.not_equal(x_sorted[1:], x_sorted[:-1], out=new_value[1:])
+    starts = np.flatnonzero(new_value)
+    counts = np.diff(np.append(starts, n))
+    mean_rank = starts + (counts - 1) / 2.0
+    ranks = np.empty(n)
+    ranks[order] = mean_rank[np.cumsum(new_value) - 1]
+    return ranks / (n - 1) - 0.5
+
+
+def estimate(
+    method: str,
+    results: Sequence[Result],
+    *,
+    theta_u: np.ndarray,
+    update: int,
+    window: ThetaWindow,
+    noise: NoiseSource,
+    sigma: float,
+) -> Estimate:
+    """Estimate ∇R(θ_u) from a batch of results with the given method (one of METHODS).
+
+    `theta_u` is the float32 θ of `update`, exactly as broadcast; `window` maps every older u_i
+    in the batch to its float32 θ (only needed for dfd). Raises ValueError for an evaluation
+    record (seed None), a result of a future update, a θ missing from the window, a noise
+    offset outside the table, or a non-finite reward.
+    """
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
+    theta_u = np.asarray(theta_u)
+    if theta_u.ndim != 1 or theta_u.dtype != np.float32:
+        raise ValueError(
+            f"theta_u must be a float32 vector, got {theta_u.dtype} of shape {theta_u.shape}"
+        )
+    d = theta_u.shape[0]
+    if not (np.isfinite(sigma) and sigma > 0):
+        raise ValueError(f"sigma must be finite and > 0, got {sigma}")
+    if update < 0:
+        raise ValueError(f"update must be >= 0, got {update}")
+    if len(results) == 0:
+        raise ValueError("cannot estimate a gradient from an empty batch")
+
+    n_in = len(results)
+    reward_n = np.empty(n_in)
+    length_n = np.empty(n_in, dtype=np.int64)
+    update_n = np.empty(n_in, dtype=np.int64)
+    offset_n = np.empty(n_in, dtype=np.int64)
+    sign_n = np.empty(n_in)
+    for i, r in enumerate(results):
+        if r.seed is None:
+            raise ValueError(
+                f"result {i} is an evaluation record (seed None); evaluations never enter a "
+                "gradient"
+            )
+        if r.update > update:
+            raise ValueError(f"result {i} is for update {r.update}, after the current {update}")
+        offset, sign = split_seed(r.seed)
+        if offset < 0 or offset + d > noise.size:
+            raise ValueError(
+                f"result {i}: noise offset {offset} with dim {d} is outside a table of "
+                f"{noise.size} entries"
+            )
+        reward_n[i] = r.reward
+        length_n[i] = r.length
+        update_n[i] = r.update
+        offset_n[i] = offset
+        sign_n[i] = sign
+    if not np.all(np.isfinite(reward_n)):
+        raise ValueError("rewards must be finite")
+
+    keep = np.ones(n_in, dtype=bool) if method == "dfd" else update_n == update
+    n = int(keep.sum())
+    timesteps_used = int(length_n[keep].sum())
+    timesteps_discarded = int(length_n[~keep].sum())
+    reward_n, update_n, offset_n, sign_n = (
+        reward_n[keep],
+        update_n[keep],
+        offset_n[keep],
+        sign_n[keep],
+    )
+    staleness_n = update - update_n
+    current = staleness_n == 0
+    n_current = int(current.sum())
+
+    if n == 0:
+        empty = np.zeros(0)
+        return Estimate(
+            method=method,
+            update=update,
+            grad=np.zeros(d),
+            used=0,
+            discarded=n_in,
+            delayed=0,
+            delayed_fraction=0.0,
+            mean_staleness=0.0,
+            max_staleness=0,
+            r_ref=0.0,
+            r_ref_from_current=False,
+            reward_mean=0.0,
+            reward_std=0.0,
+            zero_variance=True,
+            timesteps_used=0,
+            timesteps_discarded=timesteps_discarded,
+            weights_n=empty,
+            lambda_sq_n=empty,
+            lambda_dot_nu_n=empty,
+        )
+
+    reward_mean = float(reward_n.mean())
+    reward_std = float(reward_n.std())
+    zero_variance = bool(np.all(reward_n == reward_n[0]))
+    if not np.isfinite(reward_std):
+        raise ValueError("reward standard deviation overflows; rewards are too large")
+
+    r_ref = 0.0
+    r_ref_from_current = False
+    if method == "es":
+        centered_n = centered_ranks(reward_n)
+    elif zero_variance:
+        centered_n = np.zeros(n)
+    else:
+        standardized_n = (reward_n - reward_mean) / reward_std
+        if Fraction(n_current, n) >= REF_MIN_FRACTION:
+            r_ref = float(standardized_n[current].mean())
+            r_ref_from_current = True
+        centered_n = standardized_n - r_ref
+
+    theta_u64 = theta_u.astype(np.float64)
+    grad = np.zeros(d)
+    weights_n = np.empty(n)
+    lambda_sq_n = np.empty(n)
+    lambda_dot_nu_n = np.empty(n)
+    rows = max(1, CHUNK_ELEMENTS // d)
+    eps_chunk = np.empty((min(rows, n), d))
+    group_updates, group_of = np.unique(update_n, return_inverse=True)
+    for k, u_k in enumerate(group_updates):
+        nu = None if u_k == update else theta_u64 - _window_theta(window, int(u_k), d)
+        nu_sq = float(nu @ nu) if nu is not None else 0.0
+        w_sum = 0.0
+        members = np.flatnonzero(group_of == k)
+        for start in range(0, members.size, rows):
+            idx = members[start : start + rows]
+            eps = eps_chunk[: idx.size]
+            for j, i in enumerate(idx):
+                eps[j] = noise.get(int(offset_n[i]), d)
+            s = sign_n[idx]
+            eps_sq = np.einsum("ij,ij->i", eps, eps)
+            eps_nu = eps @ nu if nu is not None else np.zeros(idx.size)
+            lam_sq = sigma * sigma * eps_sq - 2.0 * sigma * s * eps_nu + nu_sq
+            if method == "es":
+                w = centered_n[idx] / (sigma * sigma)
+            else:
+                # λ = 0 only if ν = σsε exactly; it then carries no direction and weighs 0.
+                w = np.divide(centered_n[idx], lam_sq, out=np.zeros(idx.size), where=lam_sq > 0)
+            grad += (sigma * s * w) @ eps
+            w_sum += float(w.sum())
+            weights_n[idx] = w
+            lambda_sq_n[idx] = lam_sq
+            lambda_dot_nu_n[idx] = sigma * s * eps_nu - nu_sq
+        if nu is not None:
+            grad -= w_sum * nu
+    grad /= n
+
+    delayed = n - n_current
+    return Estimate(
+        method=method,
+        update=update,
+        grad=grad,
+        used=n,
+        discarded=n_in - n,
+        delayed=delayed,
+        delayed_fraction=delayed / n,
+        mean_staleness=float(staleness_n.mean()),
+        max_staleness=int(staleness_n.max()),
+        r_ref=r_ref,
+        r_ref_from_current=r_ref_from_current,
+        reward_mean=reward_mean,
+        reward_std=reward_std,
+        zero_variance=zero_variance,
+        timesteps_used=timesteps_used,
+        timesteps_discarded=timesteps_discarded,
+        weights_n=weights_n,
+        lambda_sq_n=lambda_sq_n,
+        lambda_dot_nu_n=lambda_dot_nu_n,
+    )
+
+
+def _window_theta(window: ThetaWindow, update: int, d: int) -> np.ndarray:
+    try:
+        theta = window.get(update)
+    except KeyError:
+        raise ValueError(
+            f"θ of update {update} is not in the window; results older than the window must be "
+            "dropped before estimating"
+        ) from None
+    if theta.shape != (d,):
+        raise ValueError(f"θ of update {update} has shape {theta.shape}, expected ({d},)")
+    return theta.astype(np.float64)

@@ -1,0 +1,395 @@
+"""The DFD / FD / ES estimators against independent references and known gradients."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from dfd.learner import estimators
+from dfd.learner.batcher import ThetaWindow
+from dfd.learner.estimators import METHODS, centered_ranks, estimate
+from dfd.protocol.noise import NoiseTable
+from dfd.protocol.records import Result
+
+SIGMA = 0.02
+
+
+@pytest.fixture(scope="module")
+def noise() -> NoiseTable:
+    return NoiseTable.in_memory(11, 2**16)
+
+
+def seed_of(offset: int, sign: int) -> int:
+    # Written out here rather than imported: the reference must not share the code under test.
+    return offset if sign > 0 else -offset - 1
+
+
+def offset_sign(seed: int) -> tuple[int, int]:
+    return (seed, 1) if seed >= 0 else (-seed - 1, -1)
+
+
+def theta_history(rng: np.random.Generator, d: int, updates: int, step: float) -> list[np.ndarray]:
+    """θ_0 … θ_{updates−1}: a float32 random walk with steps of norm ≈ `step`."""
+    thetas = [rng.normal(size=d).astype(np.float32)]
+    for _ in range(updates - 1):
+        thetas.append((thetas[-1] + step * rng.normal(size=d) / np.sqrt(d)).astype(np.float32))
+    return thetas
+
+
+def window_of(thetas: list[np.ndarray], max_staleness: int = 20) -> ThetaWindow:
+    window = ThetaWindow(max_staleness)
+    for u, theta in enumerate(thetas):
+        window.push(u, theta)
+    return window
+
+
+def perturbed_results(
+    rng: np.random.Generator,
+    noise: NoiseTable,
+    thetas: list[np.ndarray],
+    staleness: list[int],
+    reward_fn,
+) -> list[Result]:
+    """One result per entry of `staleness`, of θ_{u−k} ± σε at a random offset."""
+    u = len(thetas) - 1
+    d = thetas[0].size
+    out = []
+    for k in staleness:
+        offset = int(rng.integers(0, noise.size - d + 1))
+        sign = int(rng.choice([1, -1]))
+        alpha = thetas[u - k].astype(np.float64) + SIGMA * sign * noise.get(offset, d)
+        out.append(
+            Result(
+                float(reward_fn(alpha)), seed_of(offset, sign), int(rng.integers(1, 1000)), u - k
+            )
+        )
+    return out
+
+
+def reference_fd(
+    method: str,
+    results: list[Result],
+    thetas: list[np.ndarray],
+    u: int,
+    noise: NoiseTable,
+    sigma: float,
+) -> np.ndarray:
+    """The paper's estimator, one explicit λ_i at a time."""
+    used = [r for r in results if method == "dfd" or r.update == u]
+    d = thetas[u].size
+    g = np.zeros(d)
+    if not used:
+        return g
+    rewards = np.array([r.reward for r in used])
+    if rewards.max() == rewards.min():
+        return g
+    standardized = (rewards - rewards.mean()) / np.sqrt(np.mean((rewards - rewards.mean()) ** 2))
+    current = [r.update == u for r in used]
+    r_ref = standardized[current].mean() if 5 * sum(current) >= len(used) else 0.0
+    for r, r_std in zip(used, standardized, strict=True):
+        offset, sign = offset_sign(r.seed)
+        lam = (
+            sigma * sign * noise.get(offset, d).astype(np.float64)
+            + thetas[r.update].astype(np.float64)
+            - thetas[u].astype(np.float64)
+        )
+        g += (r_std - r_ref) * lam / (lam @ lam)
+    return g / len(used)
+
+
+def reference_ranks(x: np.ndarray) -> np.ndarray:
+    """Centered ranks by counting: rank_i = #{x_j < x_i} + (#{x_j = x_i} − 1) / 2."""
+    n = x.size
+    if n < 2:
+        return np.zeros(n)
+    ranks = np.array([np.sum(x < v) + (np.sum(x == v) - 1) / 2 for v in x])
+    return ranks / (n - 1) - 0.5
+
+
+def reference_es(
+    results: list[Result], u: int, noise: NoiseTable, d: int, sigma: float
+) -> np.ndarray:
+    used = [r for r in results if r.update == u]
+    g = np.zeros(d)
+    fitness = reference_ranks(np.array([r.reward for r in used]))
+    for r, f in zip(used, fitness, strict=True):
+        offset, sign = offset_sign(r.seed)
+        g += f * sign * noise.get(offset, d).astype(np.float64)
+    return g / (sigma * max(len(used), 1))
+
+
+def reference(method, results, thetas, u, noise, sigma):
+    if method == "es":
+        return reference_es(results, u, noise, thetas[u].size, sigma)
+    return reference_fd(method, results, thetas, u, noise, sigma)
+
+
+def cosine(a: np.ndarray, b: np.ndarray) -> float:
+    return float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)))
+
+
+def run(method, results, thetas, noise, sigma=SIGMA, window=None):
+    u = len(thetas) - 1
+    return estimate(
+        method,
+        results,
+        theta_u=thetas[u],
+        update=u,
+        window=window if window is not None else window_of(thetas),
+        noise=noise,
+        sigma=sigma,
+    )
+
+
+@pytest.mark.parametrize("chunk_elements", [None, 64])
+@pytest.mark.parametrize("method", METHODS)
+def test_matches_per_sample_reference(
+    method: str, chunk_elements: int | None, noise: NoiseTable, monkeypatch
+) -> None:
+    d = 37
+    if chunk_elements is not None:  # a single row per chunk: exercises the chunk loop
+        monkeypatch.setattr(estimators, "CHUNK_ELEMENTS", chunk_elements)
+    rng = np.random.default_rng(1)
+    thetas = theta_history(rng, d, updates=9, step=0.1)
+    staleness = list(rng.integers(0, 6, size=60)) + [0, 0]
+    results = perturbed_results(rng, noise, thetas, staleness, lambda a: rng.normal())
+    # offset 0 with the minus sign: seed −1, the edge of the seed encoding
+    results[-1] = Result(2.5, -1, 7, len(thetas) - 1)
+    results[-2] = Result(-1.5, 0, 3, len(thetas) - 1)
+
+    est = run(method, results, thetas, noise)
+
+    want = reference(method, results, thetas, len(thetas) - 1, noise, SIGMA)
+    np.testing.assert_allclose(est.grad, want, rtol=1e-10, atol=1e-12 * np.abs(want).max())
+    assert est.grad.dtype == np.float64 and est.grad.shape == (d,)
+    u = len(thetas) - 1
+    used = [r for r in results if method == "dfd" or r.update == u]
+    assert est.used == len(used)
+    assert est.discarded == len(results) - len(used)
+    assert est.timesteps_used == sum(r.length for r in used)
+    assert est.timesteps_discarded == sum(r.length for r in results) - est.timesteps_used
+    stale = np.array([u - r.update for r in used])
+    assert est.mean_staleness == pytest.approx(stale.mean())
+    assert est.max_staleness == stale.max()
+    assert est.delayed == np.count_nonzero(stale)
+    assert est.delayed_fraction == pytest.approx(np.count_nonzero(stale) / len(used))
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_per_result_diagnostics_are_explicit_lambda(method: str, noise: NoiseTable) -> None:
+    """weights_n, ‖λ_i‖² and ⟨λ_i, ν_i⟩ agree with λ_i built explicitly, and g = (1/N) Σ w_i λ_i."""
+    d = 23
+    rng = np.random.default_rng(2)
+    thetas = theta_history(rng, d, updates=6, step=0.2)
+    staleness = list(rng.integers(0, 5, size=30)) + [0] * 10
+    results = perturbed_results(rng, noise, thetas, staleness, lambda a: rng.normal())
+    u = len(thetas) - 1
+    est = run(method, results, thetas, noise)
+    used = [r for r in results if method == "dfd" or r.update == u]
+    lams = []
+    for r in used:
+        offset, sign = offset_sign(r.seed)
+        nu = thetas[u].astype(np.float64) - thetas[r.update].astype(np.float64)
+        lams.append(SIGMA * sign * noise.get(offset, d).astype(np.float64) - nu)
+        lam = lams[-1]
+        i = len(lams) - 1
+        np.testing.assert_allclose(est.lambda_sq_n[i], lam @ lam, rtol=1e-12)
+        np.testing.assert_allclose(est.lambda_dot_nu_n[i], lam @ nu, rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(
+        est.grad, (est.weights_n @ np.array(lams)) / len(used), rtol=1e-10, atol=1e-14
+    )
+
+
+def test_reference_reward_rule_at_the_20_percent_boundary(noise: NoiseTable) -> None:
+    """R̃_ref is the mean of the current perturbations at B/N = 3/15 exactly, the batch mean
+    (0) just below it (appendix, eq. average_calculation)."""
+    d = 12
+    rng = np.random.default_rng(3)
+    thetas = theta_history(rng, d, updates=4, step=0.1)
+    u = len(thetas) - 1
+    for n_current, from_current in ((3, True), (2, False)):
+        staleness = [0] * n_current + [1, 2, 3] * 4
+        results = perturbed_results(rng, noise, thetas, staleness, lambda a: rng.normal())
+        est = run("dfd", results, thetas, noise)
+        assert est.r_ref_from_current is from_current
+        rewards = np.array([r.reward for r in results])
+        standardized = (rewards - rewards.mean()) / rewards.std()
+        want = standardized[:n_current].mean() if from_current else 0.0
+        assert est.r_ref == pytest.approx(want, abs=1e-12)
+        want_g = reference_fd("dfd", results, thetas, u, noise, SIGMA)
+        np.testing.assert_allclose(est.grad, want_g, rtol=1e-10)
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("reward", [0.0, 3.7, -1e6 / 3])
+def test_equal_rewards_give_zero_gradient(method: str, reward: float, noise: NoiseTable) -> None:
+    rng = np.random.default_rng(4)
+    thetas = theta_history(rng, 9, updates=3, step=0.1)
+    results = perturbed_results(rng, noise, thetas, [0] * 30 + [1] * 10, lambda a: reward)
+    est = run(method, results, thetas, noise)
+    assert est.zero_variance
+    assert np.all(np.isfinite(est.grad))
+    assert not np.any(est.grad)
+
+
+def quadratic(rng: np.random.Generator, d: int):
+    """f(x) = b·x − ½ xᵀHx with H symmetric positive definite; ∇f(x) = b − Hx."""
+    q, _ = np.linalg.qr(rng.normal(size=(d, d)))
+    h = q @ np.diag(rng.uniform(0.5, 2.0, d)) @ q.T
+    b = rng.normal(size=d)
+    return (lambda x: b @ x - 0.5 * x @ h @ x), (lambda x: b - h @ x)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_current_perturbations_point_along_the_true_gradient(
+    method: str, noise: NoiseTable
+) -> None:
+    """With λ_i = σ s_i ε_i, R_i − R(θ) ≈ σ s_i ε_i·∇f, so each term is (û_i·∇f) û_i up to a
+    positive factor, û_i uniform on the sphere: its mean is ∇f/d and its second moment ‖∇f‖²/d,
+    so cos(g, ∇f) ≈ (1 + d/N)^(−1/2) = 0.992 at d = 16, N = 1000 (ES's centered ranks are a
+    monotone transform with the same symmetry). 0.95 leaves room for the σ² curvature term and
+    the sampling spread."""
+    d, n = 16, 1000
+    rng = np.random.default_rng(5)
+    f, grad_f = quadratic(rng, d)
+    thetas = theta_history(rng, d, updates=1, step=0.0)
+    results = perturbed_results(rng, noise, thetas, [0] * n, f)
+    est = run(method, results, thetas, noise)
+    assert est.used == n and est.delayed == 0
+    assert cosine(est.grad, grad_f(thetas[0].astype(np.float64))) > 0.95
+
+
+def test_delayed_perturbations_still_point_uphill(noise: NoiseTable) -> None:
+    """A batch of only delayed perturbations (staleness 1–4, ‖θ_u − θ_{u−1}‖ = σ‖ε‖/2) still
+    gives an ascent direction. Delay tilts E[g] toward the past updates (the paper's Section 4
+    bias), so the cosine is below the current-only case: over 40 seeds it ranged 0.84–0.99."""
+    d, n = 16, 400
+    rng = np.random.default_rng(6)
+    f, grad_f = quadratic(rng, d)
+    thetas = theta_history(rng, d, updates=11, step=SIGMA * np.sqrt(d) / 2)
+    results = perturbed_results(rng, noise, thetas, list(rng.integers(1, 5, size=n)), f)
+    est = run("dfd", results, thetas, noise)
+    assert est.delayed_fraction == 1.0 and not est.r_ref_from_current
+    assert cosine(est.grad, grad_f(thetas[-1].astype(np.float64))) > 0.5
+    for method in ("fd", "es"):
+        dropped = run(method, results, thetas, noise)
+        assert dropped.used == 0 and dropped.discarded == n
+        assert not np.any(dropped.grad)
+
+
+def test_delay_bias_identity(noise: NoiseTable) -> None:
+    """Paper Section 4: E⟨α' − θ_u, θ_u − θ_{u−k}⟩ = −‖θ_u − θ_{u−k}‖² for a perturbation α' of
+    θ_{u−k}; here α' − θ_u = λ_i and θ_u − θ_{u−k} = ν_i. Each term is σsε·ν − ‖ν‖², so the
+    sample mean must sit within a few standard errors (σ‖ν‖/√n) of −‖ν‖²."""
+    d = 40
+    rng = np.random.default_rng(7)
+    thetas = theta_history(rng, d, updates=6, step=0.05)
+    u = len(thetas) - 1
+    staleness = [k for k in range(6) for _ in range(500)]
+    results = perturbed_results(rng, noise, thetas, staleness, lambda a: rng.normal())
+    est = run("dfd", results, thetas, noise)
+    stale = np.array(staleness)
+    for k in range(6):
+        dots = est.lambda_dot_nu_n[stale == k]
+        nu = thetas[u].astype(np.float64) - thetas[u - k].astype(np.float64)
+        if k == 0:
+            assert not np.any(dots)
+            continue
+        se = SIGMA * np.linalg.norm(nu) / np.sqrt(dots.size)
+        assert abs(dots.mean() + nu @ nu) < 4 * se
+        assert dots.mean() < 0
+
+
+@pytest.mark.parametrize("method", ["fd", "es"])
+def test_fd_and_es_discard_delayed_results_and_count_them(method: str, noise: NoiseTable) -> None:
+    d = 10
+    rng = np.random.default_rng(8)
+    thetas = theta_history(rng, d, updates=5, step=0.1)
+    results = perturbed_results(rng, noise, thetas, [0, 2, 0, 1, 0, 0, 4, 0, 3, 0, 0, 1], np.sum)
+    current = [r for r in results if r.update == len(thetas) - 1]
+    est = run(method, results, thetas, noise)
+    assert est.used == len(current) == 7
+    assert est.discarded == 5
+    assert est.delayed == 0 and est.delayed_fraction == 0.0
+    assert est.timesteps_discarded == sum(r.length for r in results if r not in current)
+    only_current = run(method, current, thetas, noise)
+    np.testing.assert_array_equal(est.grad, only_current.grad)
+
+
+def test_fd_and_dfd_agree_when_nothing_is_delayed(noise: NoiseTable) -> None:
+    rng = np.random.default_rng(9)
+    thetas = theta_history(rng, 14, updates=3, step=0.1)
+    results = perturbed_results(rng, noise, thetas, [0] * 25, lambda a: rng.normal())
+    np.testing.assert_array_equal(
+        run("dfd", results, thetas, noise).grad, run("fd", results, thetas, noise).grad
+    )
+
+
+def test_es_is_antithetic(noise: NoiseTable) -> None:
+    """A pair ±ε whose returns differ by Δ contributes Δ-ranked fitness on both sides: for one
+    pair g = (F₊ − F₋) ε / (2σ) = ε / (2σ) when R₊ > R₋."""
+    d = 8
+    thetas = [np.zeros(d, dtype=np.float32)]
+    results = [Result(2.0, seed_of(100, 1), 5, 0), Result(1.0, seed_of(100, -1), 5, 0)]
+    est = run("es", results, thetas, noise)
+    np.testing.assert_allclose(est.grad, noise.get(100, d) / (2 * SIGMA), rtol=1e-6)
+
+
+@given(st.lists(st.integers(-5, 5), min_size=0, max_size=40))
+def test_centered_ranks_match_counting_reference(values: list[int]) -> None:
+    x = np.array(values, dtype=np.float64)
+    ranks = centered_ranks(x)
+    np.testing.assert_allclose(ranks, reference_ranks(x), atol=1e-12)
+    if x.size >= 2:
+        assert ranks.min() >= -0.5 and ranks.max() <= 0.5
+        assert abs(ranks.sum()) < 1e-9
+
+
+def test_centered_ranks_without_ties_span_the_interval() -> None:
+    ranks = centered_ranks(np.array([3.0, -1.0, 10.0, 0.5, 2.0]))
+    np.testing.assert_allclose(ranks, [0.25, -0.5, 0.5, -0.25, 0.0])
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_bad_inputs_raise(method: str, noise: NoiseTable) -> None:
+    d = 6
+    rng = np.random.default_rng(10)
+    thetas = theta_history(rng, d, updates=3, step=0.1)
+    good = perturbed_results(rng, noise, thetas, [0, 0, 0], np.sum)
+    with pytest.raises(ValueError, match="evaluation"):
+        run(method, [*good, Result(1.0, None, 5, 2)], thetas, noise)
+    with pytest.raises(ValueError, match="after the current"):
+        run(method, [*good, Result(1.0, 5, 5, 3)], thetas, noise)
+    with pytest.raises(ValueError, match="outside"):
+        run(method, [*good, Result(1.0, seed_of(noise.size - d + 1, 1), 5, 2)], thetas, noise)
+    with pytest.raises(ValueError, match="empty"):
+        run(method, [], thetas, noise)
+    with pytest.raises(ValueError, match="sigma"):
+        run(method, good, thetas, noise, sigma=0.0)
+    with pytest.raises(ValueError, match="float32"):
+        estimate(
+            method,
+            good,
+            theta_u=thetas[2].astype(np.float64),
+            update=2,
+            window=window_of(thetas),
+            noise=noise,
+            sigma=SIGMA,
+        )
+    with pytest.raises(ValueError, match="unknown method"):
+        run("ars", good, thetas, noise)
+
+
+def test_dfd_needs_the_theta_of_every_delayed_result(noise: NoiseTable) -> None:
+    rng = np.random.default_rng(11)
+    thetas = theta_history(rng, 6, updates=5, step=0.1)
+    results = perturbed_results(rng, noise, thetas, [0, 0, 4], np.sum)
+    short = ThetaWindow(max_staleness=2)
+    for u, theta in enumerate(thetas):
+        short.push(u, theta)
+    with pytest.raises(ValueError, match="not in the window"):
+        run("dfd", results, thetas, noise, window=short)
+    # fd never looks the old θ up: the delayed result is discarded
+    assert run("fd", results, thetas, noise, window=short).discarded == 1
