@@ -30,6 +30,8 @@ from dfd.protocol.errors import ProtocolError, require_int
 __all__ = [
     "KINDS",
     "MAX_LAYER_WIDTH",
+    "MAX_OBS_DIM",
+    "MAX_PARAMS",
     "Policy",
     "PolicySpec",
     "actions",
@@ -38,6 +40,10 @@ __all__ = [
 
 KINDS = ("gaussian-mlp", "mlp", "linear")
 MAX_LAYER_WIDTH = 2**16
+MAX_OBS_DIM = 2**16
+"""Largest observation (and action) dimension the protocol carries."""
+MAX_PARAMS = 2**24
+"""Largest θ the protocol carries (64 MiB of float32)."""
 OUTPUT_INIT_SCALE = 0.01
 
 
@@ -55,12 +61,16 @@ class PolicySpec:
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
             raise ProtocolError(f"policy kind must be one of {', '.join(KINDS)}; got {self.kind!r}")
-        object.__setattr__(self, "obs_dim", require_int(self.obs_dim, "obs_dim", 1, 2**20))
-        object.__setattr__(self, "act_dim", require_int(self.act_dim, "act_dim", 1, 2**16))
+        object.__setattr__(self, "obs_dim", require_int(self.obs_dim, "obs_dim", 1, MAX_OBS_DIM))
+        object.__setattr__(self, "act_dim", require_int(self.act_dim, "act_dim", 1, MAX_OBS_DIM))
         if isinstance(self.hidden, (str, bytes)) or not isinstance(self.hidden, Sequence):
             raise ProtocolError(f"hidden must be a tuple of ints, got {self.hidden!r}")
         hidden = tuple(require_int(h, "hidden width", 1, MAX_LAYER_WIDTH) for h in self.hidden)
         object.__setattr__(self, "hidden", () if self.kind == "linear" else hidden)
+        if self.num_params > MAX_PARAMS:
+            raise ProtocolError(
+                f"policy has {self.num_params} parameters, over the limit of {MAX_PARAMS}"
+            )
 
     @classmethod
     def from_spaces(

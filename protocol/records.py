@@ -26,6 +26,7 @@ int >= 0, with no trailing bytes and within the size limits below.
 
 from __future__ import annotations
 
+import math
 import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -66,6 +67,8 @@ MAX_BATCH_RECORDS = 4096
 MAX_BATCH_BYTES = MAX_BATCH_RECORDS * MAX_RECORD_BYTES
 """Largest accepted batch message (256 KiB)."""
 
+_isfinite = math.isfinite
+_I64_LO, _I64_HI = INT64_MIN, INT64_MAX
 _F32 = struct.Struct(">f")
 _F64 = struct.Struct(">d")
 _NIL = b"\xc0"
@@ -86,6 +89,17 @@ class Result:
     """u >= 0, the update whose θ was perturbed (or evaluated)."""
 
     def __post_init__(self) -> None:
+        # Fast path for what the decoder produces: exact Python types, in range.
+        if (
+            type(self.reward) is float
+            and _isfinite(self.reward)
+            and (self.seed is None or (type(self.seed) is int and _I64_LO <= self.seed <= _I64_HI))
+            and type(self.length) is int
+            and 1 <= self.length <= _I64_HI
+            and type(self.update) is int
+            and 0 <= self.update <= _I64_HI
+        ):
+            return
         object.__setattr__(self, "reward", require_float(self.reward, "reward"))
         if self.seed is not None:
             object.__setattr__(self, "seed", require_int(self.seed, "seed", INT64_MIN, INT64_MAX))

@@ -1,0 +1,148 @@
+"""Wire sizes and speeds of the protocol: result records, θ messages, noise table generation.
+
+Run: ``python bench/codec_sizes.py`` (add ``--quick`` to skip the 256 MiB noise table).
+θ sizes are for the paper's policy (appendix A.1: gaussian-mlp 64-64) on Hopper-v5 and on
+Humanoid-v5's dimensions, for an initial θ, a "trained-like" θ (init plus 1398 Adam-sized steps of
+0.01·N(0, I), DFD's Hopper update count in the paper) and a θ of plain N(0, 1) entries.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+
+import numpy as np
+
+from dfd.protocol.codec import ThetaMessage, decode_theta, encode_theta
+from dfd.protocol.noise import DEFAULT_TABLE_SEED, DEFAULT_TABLE_SIZE, NoiseTable, generate_noise
+from dfd.protocol.policy import PolicySpec
+from dfd.protocol.records import (
+    Result,
+    decode_result,
+    decode_results,
+    encode_result,
+    encode_results,
+    signed_seed,
+)
+
+
+def _best_of(fn, repeat: int = 5) -> float:
+    best = float("inf")
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def records() -> None:
+    print("== result records")
+    examples = {
+        "reward 1234.5678 (float64), seed 2**26, T 1000, u 5000": Result(
+            1234.5678, 2**26, 1000, 5000
+        ),
+        "same, -eps at offset 2**26 - 1 (seed -(2**26))": Result(
+            1234.5678, signed_seed(2**26 - 1, -1), 1000, 5000
+        ),
+        "reward 1234.5 (float32-exact), seed 2**26, T 1000, u 5000": Result(
+            1234.5, 2**26, 1000, 5000
+        ),
+        "evaluation episode (seed nil), reward 3392.1": Result(3392.1, None, 1000, 1398),
+    }
+    for name, r in examples.items():
+        print(f"  {len(encode_result(r)):3d} B  {name}")
+    rng = np.random.default_rng(0)
+    batch = [
+        Result(float(rng.normal(1000, 500)), int(rng.integers(0, 2**26)), 1000, 5000)
+        for _ in range(1000)
+    ]
+    one = [encode_result(r) for r in batch]
+    data = encode_results(batch)
+    print(f"  batch of 1000: {len(data)} B ({len(data) / 1000:.1f} B/record)")
+    t_enc = _best_of(lambda: [encode_result(r) for r in batch])
+    t_dec = _best_of(lambda: [decode_result(b) for b in one])
+    t_bdec = _best_of(lambda: decode_results(data))
+    print(
+        f"  encode {1000 / t_enc / 1e3:.0f}k rec/s, decode one by one {1000 / t_dec / 1e3:.0f}k "
+        f"rec/s, decode as a batch {1000 / t_bdec / 1e3:.0f}k rec/s"
+    )
+
+
+def _thetas(spec: PolicySpec) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(124)
+    init = spec.init(rng)
+    trained = init.copy()
+    for _ in range(1398):
+        trained += np.float32(0.01) * rng.standard_normal(spec.num_params, dtype=np.float32)
+    return {
+        "init": init,
+        "trained-like": trained,
+        "random normal": rng.standard_normal(spec.num_params, dtype=np.float32),
+    }
+
+
+def theta_messages() -> None:
+    print("== θ messages (gaussian-mlp 64-64)")
+    for env, obs_dim, act_dim in (("Hopper-v5", 11, 3), ("Humanoid-v5", 348, 17)):
+        spec = PolicySpec("gaussian-mlp", obs_dim, act_dim)
+        raw = 4 * (spec.num_params + 2 * obs_dim)
+        print(f"  {env}: d = {spec.num_params}, raw float32 θ + obs mean/std = {raw} B")
+        for name, theta in _thetas(spec).items():
+            obs_rng = np.random.default_rng(1)
+            msg = ThetaMessage(
+                incarnation=2**62 + 5,
+                update=1398,
+                theta=theta,
+                obs_mean=obs_rng.normal(0, 2, obs_dim),
+                obs_std=obs_rng.uniform(0.1, 5, obs_dim),
+                obs_clip=5.0,
+            )
+            cells = []
+            for level in (1, 6, 9):
+                data = encode_theta(msg, level)
+                assert decode_theta(data).theta.tobytes() == theta.tobytes()
+                t_enc = _best_of(lambda m=msg, lv=level: encode_theta(m, lv))
+                t_dec = _best_of(lambda b=data: decode_theta(b))
+                cells.append(
+                    f"L{level} {len(data)} B ({len(data) / raw:.1%}) "
+                    f"enc {t_enc * 1e3:.2f} ms dec {t_dec * 1e3:.2f} ms"
+                )
+            print(f"    {name:13s} " + " | ".join(cells))
+
+
+def noise(quick: bool) -> None:
+    size = 2**22 if quick else DEFAULT_TABLE_SIZE
+    print(f"== noise table: seed {DEFAULT_TABLE_SEED}, {size} float32 ({size * 4 / 2**20:.0f} MiB)")
+    threads = len(os.sched_getaffinity(0))
+    for n in sorted({1, threads}):
+        generate_noise(DEFAULT_TABLE_SEED, 2**20, threads=n)  # warm up
+        t = _best_of(lambda n=n: generate_noise(DEFAULT_TABLE_SEED, size, threads=n), repeat=2)
+        print(f"  generate in memory, {n} thread(s): {t:.2f} s ({size / t / 1e6:.0f} M/s)")
+    base = "/dev/shm" if os.access("/dev/shm", os.W_OK) else None
+    with tempfile.TemporaryDirectory(dir=base) as d:
+        t = time.perf_counter()
+        table = NoiseTable.shared(DEFAULT_TABLE_SEED, size, d)
+        t_create = time.perf_counter() - t
+        t = time.perf_counter()
+        NoiseTable.shared(DEFAULT_TABLE_SEED, size, d)
+        t_map = time.perf_counter() - t
+        print(
+            f"  shared in {d}: create {t_create:.2f} s, map existing {t_map * 1e3:.2f} ms, "
+            f"digest {table.digest()}"
+        )
+        del table
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="a 16 MiB noise table only")
+    args = parser.parse_args()
+    records()
+    theta_messages()
+    noise(args.quick)
+
+
+if __name__ == "__main__":
+    main()
