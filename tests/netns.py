@@ -1,0 +1,337 @@
+"""Test hosts made of Linux network namespaces, for tests that need a network that can fail.
+
+    with NetnsLab() as lab:
+        learner, worker = lab.add_host("learner"), lab.add_host("worker")
+        server = learner.popen([sys.executable, "-m", "dfd.learner", ...])
+        with worker.link_down():
+            ...                      # the worker's cable is pulled
+        conn = worker.socket()       # an in-process socket that lives in the worker's namespace
+
+Each lab is a star: a hub namespace holding a Linux bridge, and one namespace per host joined to
+it by a veth pair (`eth0` inside the host, `p<i>` on the hub). Hosts get consecutive addresses in
+a private /24 (10.77.0.0/24 by default) that exist only inside the lab's namespaces: no interface,
+address or route is added to the namespace the tests run in, and the hosts have no default route,
+so nothing sent inside a lab can leave it.
+
+`cut()` sets the host's hub port down, like unplugging its cable at the switch: the host keeps its
+address and open sockets, and packets are lost until `restore()`.
+
+Needs root (CAP_NET_ADMIN, CAP_SYS_ADMIN) and iproute2; `netns_unavailable_reason()` says why a
+lab cannot be built here. Cleanup is always done: processes started with `popen` are terminated,
+then the namespaces are deleted, on `close()`, on leaving the `with` block and at interpreter exit.
+Namespace names carry the creating process's id, so namespaces left by a killed run are removed
+by the next run.
+"""
+
+from __future__ import annotations
+
+import atexit
+import ctypes
+import ipaddress
+import itertools
+import logging
+import os
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import threading
+import weakref
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+DEFAULT_SUBNET = "10.77.0.0/24"
+PREFIX = "dfdt"  # every namespace this module creates is named dfdt<pid>x<n>-...
+_NAME_RE = re.compile(rf"^{PREFIX}(\d+)x\d+-")
+_HOST_NAME_RE = re.compile(r"^[a-z][a-z0-9]{0,11}$")
+_CLONE_NEWNET = 0x40000000
+_counter = itertools.count()
+_live_labs: weakref.WeakSet[NetnsLab] = weakref.WeakSet()
+
+
+class NetnsError(RuntimeError):
+    """A namespace, link or address could not be set up."""
+
+
+def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
+    proc = subprocess.run(["ip", *args], capture_output=True, text=True, timeout=30)
+    if check and proc.returncode != 0:
+        raise NetnsError(f"ip {' '.join(args)}: {proc.stderr.strip() or proc.returncode}")
+    return proc
+
+
+def netns_unavailable_reason() -> str | None:
+    """None if labs can be built here, else a sentence saying why not."""
+    if not hasattr(os, "geteuid") or os.geteuid() != 0:
+        return "network namespaces need root"
+    if shutil.which("ip") is None:
+        return "iproute2 ('ip') is not installed"
+    probe = f"{PREFIX}{os.getpid()}x{next(_counter)}-probe"
+    try:
+        _ip("netns", "add", probe)
+    except (NetnsError, OSError, subprocess.SubprocessError) as exc:
+        return f"'ip netns add' failed: {exc}"
+    try:
+        _ip("-n", probe, "link", "add", "br0", "type", "bridge")
+    except NetnsError as exc:
+        return f"cannot create a bridge in a namespace: {exc}"
+    finally:
+        _ip("netns", "del", probe, check=False)
+    return None
+
+
+def remove_stale_namespaces() -> list[str]:
+    """Delete namespaces named by this module whose creating process no longer exists."""
+    proc = _ip("netns", "list", check=False)
+    removed = []
+    for line in proc.stdout.splitlines():
+        name = line.split()[0] if line.split() else ""
+        m = _NAME_RE.match(name)
+        if m is None:
+            continue
+        pid = int(m.group(1))
+        if pid == os.getpid() or _pid_alive(pid):
+            continue
+        _kill_namespace_processes(name)
+        if _ip("netns", "del", name, check=False).returncode == 0:
+            removed.append(name)
+    return removed
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _kill_namespace_processes(netns: str) -> None:
+    """SIGKILL whatever still runs inside one of this module's namespaces."""
+    proc = _ip("netns", "pids", netns, check=False)
+    for pid_s in proc.stdout.split():
+        try:
+            os.kill(int(pid_s), signal.SIGKILL)
+        except (ProcessLookupError, ValueError):
+            pass
+
+
+def _setns(fd: int) -> None:
+    setns = getattr(os, "setns", None)
+    if setns is not None:
+        setns(fd, _CLONE_NEWNET)
+        return
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.setns(fd, _CLONE_NEWNET) != 0:
+        err = ctypes.get_errno()
+        raise OSError(err, os.strerror(err))
+
+
+class Host:
+    """One test host: a network namespace with `eth0` on the lab's bridge."""
+
+    def __init__(self, lab: NetnsLab, name: str, netns: str, ip: str, port: str) -> None:
+        self.lab = lab
+        self.name = name
+        """The short name given to `add_host`."""
+        self.netns = netns
+        """The namespace's name (for `ip netns exec`)."""
+        self.ip = ip
+        """The host's address on the lab subnet."""
+        self.hub_port = port
+        """Its veth end on the hub's bridge."""
+
+    def __repr__(self) -> str:
+        return f"Host({self.name!r}, ip={self.ip!r}, netns={self.netns!r})"
+
+    def command(self, argv: Sequence[str]) -> list[str]:
+        """`argv` prefixed so that it runs inside this host."""
+        return ["ip", "netns", "exec", self.netns, *argv]
+
+    def popen(self, argv: Sequence[str], **kwargs: Any) -> subprocess.Popen:
+        """Start `argv` inside this host; it is terminated when the lab closes.
+
+        It runs in its own session (process group), so the lab can stop its children too.
+        """
+        kwargs.setdefault("start_new_session", True)
+        proc = subprocess.Popen(self.command(argv), **kwargs)
+        self.lab._procs.append((proc, bool(kwargs["start_new_session"])))
+        return proc
+
+    def run(
+        self, argv: Sequence[str], *, timeout: float = 30.0, check: bool = True, **kwargs: Any
+    ) -> subprocess.CompletedProcess:
+        """Run `argv` inside this host to completion (bounded by `timeout`)."""
+        kwargs.setdefault("capture_output", True)
+        kwargs.setdefault("text", True)
+        return subprocess.run(self.command(argv), timeout=timeout, check=check, **kwargs)
+
+    def socket(self, family: int = socket.AF_INET, type: int = socket.SOCK_STREAM) -> socket.socket:
+        """A socket of the calling process that lives in this host's network namespace.
+
+        It is created on a short-lived thread that joins the namespace (a thread's network
+        namespace is its own), so the calling thread never leaves the namespace it is in.
+        """
+        made: list[socket.socket] = []
+        errors: list[BaseException] = []
+
+        def make() -> None:
+            try:
+                fd = os.open(f"/run/netns/{self.netns}", os.O_RDONLY)
+                try:
+                    _setns(fd)
+                finally:
+                    os.close(fd)
+                made.append(socket.socket(family, type))
+            except BaseException as exc:  # re-raised on the caller's thread
+                errors.append(exc)
+
+        thread = threading.Thread(target=make, name=f"setns-{self.name}")
+        thread.start()
+        thread.join()
+        if errors:
+            raise NetnsError(f"cannot open a socket in {self.netns}: {errors[0]}") from errors[0]
+        return made[0]
+
+    @property
+    def link_up(self) -> bool:
+        """Whether the host's hub port is up."""
+        out = _ip("-n", self.lab.hub, "-o", "link", "show", self.hub_port).stdout
+        flags = out.partition("<")[2].partition(">")[0].split(",")
+        return "UP" in flags
+
+    def cut(self) -> None:
+        """Unplug the host: its hub port goes down; sockets and addresses stay as they are."""
+        _ip("-n", self.lab.hub, "link", "set", self.hub_port, "down")
+
+    def restore(self) -> None:
+        """Plug the host back in."""
+        _ip("-n", self.lab.hub, "link", "set", self.hub_port, "up")
+
+    @contextmanager
+    def link_down(self) -> Iterator[Host]:
+        """The host is cut inside the block and restored on leaving it, whatever happens."""
+        self.cut()
+        try:
+            yield self
+        finally:
+            self.restore()
+
+
+class NetnsLab:
+    """A set of test hosts on one private bridge. Use as a context manager."""
+
+    def __init__(self, subnet: str = DEFAULT_SUBNET) -> None:
+        net = ipaddress.ip_network(subnet)
+        if not isinstance(net, ipaddress.IPv4Network) or net.prefixlen < 16 or not net.is_private:
+            raise ValueError(f"lab subnet must be a private IPv4 /16../30 network, got {subnet!r}")
+        self.subnet = net
+        self.id = f"{PREFIX}{os.getpid()}x{next(_counter)}"
+        self.hub = f"{self.id}-hub"
+        self.hosts: dict[str, Host] = {}
+        self._addresses = net.hosts()
+        self._procs: list[tuple[subprocess.Popen, bool]] = []
+        self._namespaces: list[str] = []
+        self._closed = False
+        remove_stale_namespaces()
+        _live_labs.add(self)
+        try:
+            self._add_namespace(self.hub)
+            _ip("-n", self.hub, "link", "add", "br0", "type", "bridge")
+            _ip("-n", self.hub, "link", "set", "br0", "up")
+        except BaseException:
+            self.close()
+            raise
+
+    def __enter__(self) -> NetnsLab:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _add_namespace(self, name: str) -> None:
+        _ip("netns", "add", name)
+        self._namespaces.append(name)
+        _ip("-n", name, "link", "set", "lo", "up")
+
+    def add_host(self, name: str) -> Host:
+        """A new host with the next free address on the subnet."""
+        if self._closed:
+            raise NetnsError("the lab is closed")
+        if not _HOST_NAME_RE.match(name):
+            raise ValueError(f"host name must match {_HOST_NAME_RE.pattern}, got {name!r}")
+        if name in self.hosts:
+            raise ValueError(f"host {name!r} already exists")
+        try:
+            ip = str(next(self._addresses))
+        except StopIteration:
+            raise NetnsError(f"no free address left in {self.subnet}") from None
+        netns = f"{self.id}-{name}"
+        port = f"p{len(self.hosts)}"
+        self._add_namespace(netns)
+        _ip(
+            "-n",
+            self.hub,
+            "link",
+            "add",
+            port,
+            "type",
+            "veth",
+            "peer",
+            "name",
+            "eth0",
+            "netns",
+            netns,
+        )
+        _ip("-n", self.hub, "link", "set", port, "master", "br0")
+        _ip("-n", self.hub, "link", "set", port, "up")
+        _ip("-n", netns, "addr", "add", f"{ip}/{self.subnet.prefixlen}", "dev", "eth0")
+        _ip("-n", netns, "link", "set", "eth0", "up")
+        host = Host(self, name, netns, ip, port)
+        self.hosts[name] = host
+        return host
+
+    def close(self) -> None:
+        """Stop every process started in the lab, then delete its namespaces. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        for proc, own_group in self._procs:
+            _stop(proc, own_group)
+        for netns in reversed(self._namespaces):
+            _kill_namespace_processes(netns)
+            res = _ip("netns", "del", netns, check=False)
+            if res.returncode != 0:
+                log.warning("could not delete namespace %s: %s", netns, res.stderr.strip())
+        self._namespaces.clear()
+        _live_labs.discard(self)
+
+
+def _stop(proc: subprocess.Popen, own_group: bool, grace: float = 3.0) -> None:
+    """SIGTERM, then SIGKILL after `grace` s: the process's own group if it has one."""
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        if proc.poll() is not None:
+            break
+        try:
+            if own_group:
+                os.killpg(proc.pid, sig)
+            else:
+                proc.send_signal(sig)
+        except ProcessLookupError:
+            pass
+        try:
+            proc.wait(grace)
+        except subprocess.TimeoutExpired:
+            continue
+
+
+@atexit.register
+def _close_all_labs() -> None:
+    for lab in list(_live_labs):
+        lab.close()
