@@ -1,0 +1,440 @@
+"""K copies of one gymnasium environment stepped in lockstep, at the simulator's speed.
+
+The worker's cost is simulator time (paper §3.2: workers evaluate R(α) continually), so a step of
+K environments should cost K simulator steps and little else. For Hopper-v5, Walker2d-v5,
+HalfCheetah-v5 and Ant-v5 the step below calls ``mujoco.mj_step(model, data, nstep=frame_skip)``
+on each copy and computes the observation, reward and termination for all K copies at once with
+numpy, writing into preallocated buffers; the formulas, their operation order and their dtypes are
+those of gymnasium's own ``step`` for those classes, so observations and rewards are bit for bit the
+ones ``gym.make(env_id).step`` returns. Resets go through gymnasium's own ``reset`` (same reset
+noise, same seeding), and the time limit is gymnasium's ``TimeLimit``: ``truncated`` once
+``max_episode_steps`` steps have run. Any other environment with Box spaces is stepped through its
+unwrapped gymnasium env (the generic path), with the same time limit.
+
+A fast path is taken only for exactly those classes with rendering off; the env's own attributes
+(weights, health ranges, frame skip, model file) are read, so ``env_kwargs`` that tune them are
+honoured.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium.wrappers import OrderEnforcing, PassiveEnvChecker, TimeLimit
+
+__all__ = ["VecEnv", "make_vec_env"]
+
+_QPOS_QVEL = int(mujoco.mjtState.mjSTATE_QPOS) | int(mujoco.mjtState.mjSTATE_QVEL)
+
+# Wrappers gym.make adds that change nothing an episode returns; past them the unwrapped env is
+# stepped directly (the time limit is applied here).
+_INERT_WRAPPERS = (TimeLimit, OrderEnforcing, PassiveEnvChecker)
+
+
+class VecEnv:
+    """K copies of one env; ``step`` advances all of them with one action row each.
+
+    Buffers (overwritten in place; read them before the next call):
+    ``obs`` (K, obs_dim) current observations, ``reward`` (K,) float64, ``terminated`` and
+    ``truncated`` (K,) bool, ``elapsed`` (K,) steps since each copy's reset. A copy whose episode
+    ended must be ``reset`` before the next ``step``.
+    """
+
+    fast: bool = False
+    """True when the MuJoCo fast path steps this env."""
+
+    def __init__(self, envs: list[gym.Env], max_episode_steps: int | None) -> None:
+        env0 = envs[0]
+        obs_space, act_space = env0.observation_space, env0.action_space
+        if not isinstance(obs_space, gym.spaces.Box) or not isinstance(act_space, gym.spaces.Box):
+            raise ValueError(
+                f"only Box observation and action spaces are supported, got {obs_space} and "
+                f"{act_space}"
+            )
+        if len(obs_space.shape) != 1 or len(act_space.shape) != 1:
+            raise ValueError(
+                f"observations and actions must be vectors, got shapes {obs_space.shape} and "
+                f"{act_space.shape}"
+            )
+        if max_episode_steps is not None and max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps must be >= 1 or None, got {max_episode_steps}")
+        self._wrapped = envs
+        self.num_envs = K = len(envs)
+        self.obs_dim = int(obs_space.shape[0])
+        self.act_dim = int(act_space.shape[0])
+        self.obs_dtype = np.dtype(obs_space.dtype)
+        self.act_low = np.asarray(act_space.low)
+        self.act_high = np.asarray(act_space.high)
+        self.max_episode_steps = max_episode_steps
+        self._limit = max_episode_steps if max_episode_steps is not None else np.iinfo(np.int64).max
+        self.obs = np.zeros((K, self.obs_dim), self.obs_dtype)
+        self.reward = np.zeros(K, np.float64)
+        self.terminated = np.zeros(K, bool)
+        self.truncated = np.zeros(K, bool)
+        self.elapsed = np.zeros(K, np.int64)
+
+    def reset(self, k: int, seed: int | None = None) -> None:
+        """Reset copy k (gymnasium's ``reset(seed=seed)``); its observation goes to ``obs[k]``."""
+        self.obs[k] = self._reset(k, seed)
+        self.elapsed[k] = 0
+        self.terminated[k] = False
+        self.truncated[k] = False
+
+    def step(self, actions: np.ndarray) -> None:
+        """Step every copy with its row of ``actions`` (K, act_dim)."""
+        self._step(actions)
+        self.elapsed += 1
+        np.greater_equal(self.elapsed, self._limit, out=self.truncated)
+
+    def close(self) -> None:
+        for env in self._wrapped:
+            env.close()
+
+    def _reset(self, k: int, seed: int | None) -> np.ndarray:
+        raise NotImplementedError
+
+    def _step(self, actions: np.ndarray) -> None:
+        raise NotImplementedError
+
+
+class _GenericVecEnv(VecEnv):
+    """Any Box env: one ``step`` call per copy, past gym.make's inert wrappers."""
+
+    def __init__(self, envs: list[gym.Env], max_episode_steps: int | None) -> None:
+        super().__init__(envs, max_episode_steps)
+        self._envs = [_strip_inert(env) for env in envs]
+        self._env_truncated = np.zeros(self.num_envs, bool)
+
+    def _reset(self, k: int, seed: int | None) -> np.ndarray:
+        self._env_truncated[k] = False
+        obs, _ = self._envs[k].reset(seed=seed)
+        return obs
+
+    def _step(self, actions: np.ndarray) -> None:
+        for k, env in enumerate(self._envs):
+            obs, reward, terminated, truncated, _ = env.step(actions[k])
+            self.obs[k] = obs
+            self.reward[k] = float(reward)
+            self.terminated[k] = bool(terminated)
+            self._env_truncated[k] = bool(truncated)
+
+    def step(self, actions: np.ndarray) -> None:
+        super().step(actions)
+        np.logical_or(self.truncated, self._env_truncated, out=self.truncated)
+
+
+def _strip_inert(env: gym.Env) -> gym.Env:
+    """The env under gym.make's inert wrappers, or ``env`` itself if any other wrapper is there."""
+    inner = env
+    while isinstance(inner, gym.Wrapper):
+        if not isinstance(inner, _INERT_WRAPPERS):
+            return env
+        inner = inner.env
+    return inner
+
+
+class _MujocoVecEnv(VecEnv):
+    """Common part of the MuJoCo fast paths: per copy one mj_step call and one state read."""
+
+    fast = True
+
+    def __init__(self, envs: list[gym.Env], max_episode_steps: int | None) -> None:
+        super().__init__(envs, max_episode_steps)
+        self._envs = [env.unwrapped for env in envs]
+        u = self._envs[0]
+        self._frame_skip = int(u.frame_skip)
+        self._dt = u.dt
+        self._nq, self._nv = int(u.model.nq), int(u.model.nv)
+        self._models = [e.model for e in self._envs]
+        self._datas = [e.data for e in self._envs]
+        self._ctrls = [d.ctrl for d in self._datas]  # views into each MjData; they never move
+        K = self.num_envs
+        self._state = np.zeros((K, self._nq + self._nv), np.float64)  # [qpos, qvel] per copy
+        self._state_rows = list(self._state)
+        self._ctrl_cost = np.zeros(K, np.float32)
+        self._ctrl_sq = np.zeros((K, self.act_dim), np.float32)
+        self._tmp = np.zeros(K, np.float64)
+
+    def _read_state(self, k: int) -> None:
+        mujoco.mj_getState(self._models[k], self._datas[k], self._state_rows[k], _QPOS_QVEL)
+
+    def _step_sims(self, actions: np.ndarray) -> None:
+        # gymnasium also calls mj_rnePostConstraint here; it only fills cacc/cfrc_int/cfrc_ext,
+        # which Hopper, Walker2d and HalfCheetah never read (nor does the next mj_step)
+        step, get, fs, spec = mujoco.mj_step, mujoco.mj_getState, self._frame_skip, _QPOS_QVEL
+        for ctrl, m, d, row, a in zip(
+            self._ctrls, self._models, self._datas, self._state_rows, actions, strict=True
+        ):
+            ctrl[:] = a
+            step(m, d, fs)
+            get(m, d, row, spec)
+
+    def _control_cost(self, actions: np.ndarray, weight: float) -> np.ndarray:
+        # gymnasium: weight * np.sum(np.square(action)), computed in the action's dtype
+        if actions.dtype != self._ctrl_sq.dtype:
+            self._ctrl_sq = np.zeros(actions.shape, actions.dtype)
+            self._ctrl_cost = np.zeros(actions.shape[0], actions.dtype)
+        c, sq = self._ctrl_cost, self._ctrl_sq
+        np.square(actions, out=sq)
+        np.sum(sq, axis=1, out=c)
+        np.multiply(c, weight, out=c)
+        return c
+
+
+class _PlanarVecEnv(_MujocoVecEnv):
+    """Hopper-v5, Walker2d-v5: forward velocity + healthy bonus − control cost; unhealthy ends."""
+
+    def __init__(self, envs: list[gym.Env], max_episode_steps: int | None) -> None:
+        super().__init__(envs, max_episode_steps)
+        u = self._envs[0]
+        nq, nv = self._nq, self._nv
+        self._fw = float(u._forward_reward_weight)
+        self._cw = float(u._ctrl_cost_weight)
+        self._hr = float(u._healthy_reward)
+        self._term_unhealthy = bool(u._terminate_when_unhealthy)
+        self._p0 = 1 if u._exclude_current_positions_from_observation else 0
+        self._clip_qvel = True
+        # health as strict bounds on columns 1.. of [qpos, qvel]: z, angle (and for Hopper every
+        # state entry from index 2); a column with two ranges takes the tighter bound of each side
+        # (a < x and b < x  <=>  max(a, b) < x, NaN failing both)
+        min_z, max_z = u._healthy_z_range
+        min_a, max_a = u._healthy_angle_range
+        lo = [float(min_z), float(min_a)]
+        hi = [float(max_z), float(max_a)]
+        if hasattr(u, "_healthy_state_range"):
+            min_s, max_s = u._healthy_state_range
+            lo[1], hi[1] = max(lo[1], float(min_s)), min(hi[1], float(max_s))
+            lo += [float(min_s)] * (nq + nv - 3)
+            hi += [float(max_s)] * (nq + nv - 3)
+        self._health_cols = slice(1, 1 + len(lo))
+        self._h_lo = np.array(lo, np.float64)
+        self._h_hi = np.array(hi, np.float64)
+        K = self.num_envs
+        self._b1 = np.zeros((K, len(lo)), bool)
+        self._b2 = np.zeros((K, len(lo)), bool)
+        self._healthy = np.zeros(K, bool)
+        self._x_prev = np.zeros(K, np.float64)
+
+    def _reset(self, k: int, seed: int | None) -> np.ndarray:
+        obs, _ = self._envs[k].reset(seed=seed)
+        self._read_state(k)
+        return obs
+
+    def _step(self, actions: np.ndarray) -> None:
+        st, nq = self._state, self._nq
+        np.copyto(self._x_prev, st[:, 0])
+        self._step_sims(actions)
+        # observation: qpos[p0:], clip(qvel, -10, 10)
+        n_pos = nq - self._p0
+        self.obs[:, :n_pos] = st[:, self._p0 : nq]
+        vel = self.obs[:, n_pos:]
+        if self._clip_qvel:
+            np.maximum(st[:, nq:], -10.0, out=vel)
+            np.minimum(vel, 10.0, out=vel)
+        else:
+            vel[:] = st[:, nq:]
+        # health
+        cols = st[:, self._health_cols]
+        np.less(self._h_lo, cols, out=self._b1)
+        np.less(cols, self._h_hi, out=self._b2)
+        np.logical_and(self._b1, self._b2, out=self._b1)
+        np.all(self._b1, axis=1, out=self._healthy)
+        # reward = (fw * (x_after - x_before) / dt + healthy * hr) - cw * sum(a^2)
+        r = self.reward
+        np.subtract(st[:, 0], self._x_prev, out=r)
+        np.divide(r, self._dt, out=r)
+        np.multiply(r, self._fw, out=r)
+        np.multiply(self._healthy, self._hr, out=self._tmp)
+        np.add(r, self._tmp, out=r)
+        np.subtract(r, self._control_cost(actions, self._cw), out=r)
+        if self._term_unhealthy:
+            np.logical_not(self._healthy, out=self.terminated)
+        else:
+            self.terminated[:] = False
+
+
+class _HopperVecEnv(_PlanarVecEnv):
+    pass
+
+
+class _Walker2dVecEnv(_PlanarVecEnv):
+    pass
+
+
+class _HalfCheetahVecEnv(_MujocoVecEnv):
+    """HalfCheetah-v5: forward velocity − control cost; never terminates."""
+
+    def __init__(self, envs: list[gym.Env], max_episode_steps: int | None) -> None:
+        super().__init__(envs, max_episode_steps)
+        u = self._envs[0]
+        self._fw = float(u._forward_reward_weight)
+        self._cw = float(u._ctrl_cost_weight)
+        self._p0 = 1 if u._exclude_current_positions_from_observation else 0
+        self._x_prev = np.zeros(self.num_envs, np.float64)
+
+    def _reset(self, k: int, seed: int | None) -> np.ndarray:
+        obs, _ = self._envs[k].reset(seed=seed)
+        self._read_state(k)
+        return obs
+
+    def _step(self, actions: np.ndarray) -> None:
+        st = self._state
+        np.copyto(self._x_prev, st[:, 0])
+        self._step_sims(actions)
+        self.obs[:] = st[:, self._p0 :]
+        # reward = fw * (x_after - x_before) / dt - cw * sum(a^2)
+        r = self.reward
+        np.subtract(st[:, 0], self._x_prev, out=r)
+        np.divide(r, self._dt, out=r)
+        np.multiply(r, self._fw, out=r)
+        np.subtract(r, self._control_cost(actions, self._cw), out=r)
+
+
+class _AntVecEnv(_MujocoVecEnv):
+    """Ant-v5: main-body forward velocity + healthy bonus − control and contact costs."""
+
+    def __init__(self, envs: list[gym.Env], max_episode_steps: int | None) -> None:
+        super().__init__(envs, max_episode_steps)
+        u = self._envs[0]
+        K, nq, nv = self.num_envs, self._nq, self._nv
+        self._fw = float(u._forward_reward_weight)
+        self._cw = float(u._ctrl_cost_weight)
+        self._ccw = float(u._contact_cost_weight)
+        self._hr = float(u._healthy_reward)
+        self._term_unhealthy = bool(u._terminate_when_unhealthy)
+        self._min_z, self._max_z = (float(v) for v in u._healthy_z_range)
+        self._cf_lo, self._cf_hi = (float(v) for v in u._contact_force_range)
+        self._p0 = 2 if u._exclude_current_positions_from_observation else 0
+        self._with_cfrc = bool(u._include_cfrc_ext_in_observation)
+        body = u.data.body(u._main_body).id
+        nbody = int(u.model.nbody)
+        self._xy_views = [d.xpos[body, :2] for d in self._datas]
+        self._cfrc_views = [d.cfrc_ext for d in self._datas]
+        self._xy = np.zeros((K, 2), np.float64)
+        self._xy_prev = np.zeros((K, 2), np.float64)
+        self._cfrc = np.zeros((K, nbody, 6), np.float64)
+        self._cf = np.zeros((K, nbody, 6), np.float64)
+        self._cf_flat = self._cf.reshape(K, nbody * 6)
+        self._cf_obs = self._cf[:, 1:].reshape(K, (nbody - 1) * 6)
+        self._finite = np.zeros((K, nq + nv), bool)
+        self._healthy = np.zeros(K, bool)
+        self._b = np.zeros(K, bool)
+        self._contact_cost = np.zeros(K, np.float64)
+        self._n_pos = nq - self._p0
+
+    def _read_state(self, k: int) -> None:
+        super()._read_state(k)
+        self._xy[k] = self._xy_views[k]
+
+    def _reset(self, k: int, seed: int | None) -> np.ndarray:
+        obs, _ = self._envs[k].reset(seed=seed)
+        self._read_state(k)
+        return obs
+
+    def _step_sims(self, actions: np.ndarray) -> None:
+        step, rne, get = mujoco.mj_step, mujoco.mj_rnePostConstraint, mujoco.mj_getState
+        fs, spec = self._frame_skip, _QPOS_QVEL
+        for ctrl, m, d, row, a, xy_row, xy_v, cf_row, cf_v in zip(
+            self._ctrls, self._models, self._datas, self._state_rows, actions,
+            self._xy, self._xy_views, self._cfrc, self._cfrc_views, strict=True,
+        ):  # fmt: skip
+            ctrl[:] = a
+            step(m, d, fs)
+            rne(m, d)
+            get(m, d, row, spec)
+            xy_row[:] = xy_v
+            cf_row[:] = cf_v
+
+    def _step(self, actions: np.ndarray) -> None:
+        st, nq, n_pos = self._state, self._nq, self._n_pos
+        np.copyto(self._xy_prev, self._xy)
+        self._step_sims(actions)
+        # contact forces = clip(cfrc_ext, lo, hi)
+        cf = self._cf
+        np.maximum(self._cfrc, self._cf_lo, out=cf)
+        np.minimum(cf, self._cf_hi, out=cf)
+        # observation: qpos[p0:], qvel, contact forces of bodies 1..
+        obs = self.obs
+        obs[:, :n_pos] = st[:, self._p0 : nq]
+        obs[:, n_pos : n_pos + self._nv] = st[:, nq:]
+        if self._with_cfrc:
+            obs[:, n_pos + self._nv :] = self._cf_obs
+        # health: all of [qpos, qvel] finite and min_z <= z <= max_z
+        np.isfinite(st, out=self._finite)
+        np.all(self._finite, axis=1, out=self._healthy)
+        z = st[:, 2]
+        np.less_equal(self._min_z, z, out=self._b)
+        np.logical_and(self._healthy, self._b, out=self._healthy)
+        np.less_equal(z, self._max_z, out=self._b)
+        np.logical_and(self._healthy, self._b, out=self._healthy)
+        # reward = (x_velocity * fw + healthy * hr) - (ctrl_cost + contact_cost)
+        r = self.reward
+        np.subtract(self._xy[:, 0], self._xy_prev[:, 0], out=r)
+        np.divide(r, self._dt, out=r)
+        np.multiply(r, self._fw, out=r)
+        np.multiply(self._healthy, self._hr, out=self._tmp)
+        np.add(r, self._tmp, out=r)
+        cc = self._contact_cost
+        np.square(cf, out=cf)  # cf is rebuilt from cfrc at the next step
+        np.sum(self._cf_flat, axis=1, out=cc)
+        np.multiply(cc, self._ccw, out=cc)
+        np.add(self._control_cost(actions, self._cw), cc, out=self._tmp)
+        np.subtract(r, self._tmp, out=r)
+        if self._term_unhealthy:
+            np.logical_not(self._healthy, out=self.terminated)
+        else:
+            self.terminated[:] = False
+
+
+def _fast_paths() -> dict[type, type[VecEnv]]:
+    from gymnasium.envs.mujoco.ant_v5 import AntEnv
+    from gymnasium.envs.mujoco.half_cheetah_v5 import HalfCheetahEnv
+    from gymnasium.envs.mujoco.hopper_v5 import HopperEnv
+    from gymnasium.envs.mujoco.walker2d_v5 import Walker2dEnv
+
+    return {
+        HopperEnv: _HopperVecEnv,
+        Walker2dEnv: _Walker2dVecEnv,
+        HalfCheetahEnv: _HalfCheetahVecEnv,
+        AntEnv: _AntVecEnv,
+    }
+
+
+def make_vec_env(
+    env_id: str,
+    env_kwargs: dict[str, Any] | None,
+    num_envs: int,
+    max_episode_steps: int | None = None,
+    *,
+    fast: bool = True,
+) -> VecEnv:
+    """Make ``num_envs`` copies of ``gym.make(env_id, **env_kwargs)`` stepped in lockstep.
+
+    ``max_episode_steps`` defaults to the registered time limit (None = none). ``fast=False``
+    forces the generic path (for comparisons).
+    """
+    if num_envs < 1:
+        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    if max_episode_steps is not None and max_episode_steps < 1:
+        raise ValueError(f"max_episode_steps must be >= 1 or None, got {max_episode_steps}")
+    kwargs = dict(env_kwargs or {})
+    make_kw: dict[str, Any] = {}
+    if max_episode_steps is not None:
+        make_kw["max_episode_steps"] = int(max_episode_steps)
+    envs = [gym.make(env_id, **make_kw, **kwargs) for _ in range(num_envs)]
+    try:
+        limit = envs[0].spec.max_episode_steps if envs[0].spec is not None else None
+        if max_episode_steps is not None:
+            limit = int(max_episode_steps)
+        cls: type[VecEnv] = _GenericVecEnv
+        u = envs[0].unwrapped
+        if fast and getattr(u, "render_mode", None) is None:
+            cls = _fast_paths().get(type(u), _GenericVecEnv)
+        return cls(envs, limit)
+    except BaseException:
+        for env in envs:
+            env.close()
+        raise
