@@ -42,8 +42,10 @@ KINDS = ("gaussian-mlp", "mlp", "linear")
 MAX_LAYER_WIDTH = 2**16
 MAX_OBS_DIM = 2**16
 """Largest observation (and action) dimension the protocol carries."""
-MAX_PARAMS = 2**24
-"""Largest θ the protocol carries (64 MiB of float32)."""
+MAX_PARAMS = 2**21
+"""Largest θ the protocol carries (8 MiB of float32, twice the ~10^6 parameters dfd targets), so the
+largest θ message fits in the smallest Zenoh ``max_message_size`` dfd's transport accepts
+(``zenoh_config.MIN_RX_MESSAGE_BYTES``); Zenoh drops larger messages silently."""
 OUTPUT_INIT_SCALE = 0.01
 
 
