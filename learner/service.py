@@ -328,7 +328,10 @@ class Learner:
         for u, th in zip(state.window_updates.tolist(), state.window_thetas, strict=True):
             self.window.push(int(u), th.copy())
         self.obs_stat = RunningStat.from_moments(state.obs_count, state.obs_mean, state.obs_m2)
-        self.batcher.restore(state.pending, state.counters, state.timesteps)
+        batcher_counters = {
+            k.removeprefix("batcher_"): v for k, v in state.counters.items() if k.startswith("batcher_")
+        }
+        self.batcher.restore(state.pending, batcher_counters, state.timesteps)
         for k, v in state.counters.items():
             if k.startswith("rejected_"):
                 self.rejected[k[len("rejected_") :]] = int(v)

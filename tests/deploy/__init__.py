@@ -1,0 +1,1 @@
+"""Offline checks of the deployment files (Dockerfile, docker-compose.yml, deploy/k8s)."""

@@ -1,0 +1,145 @@
+"""The real command lines: `dfd-learner serve --local-workers 2`, a late `dfd-worker`, bad options."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+import tomllib
+
+import pytest
+
+from tests.integration.helpers import (
+    SMALL_NOISE,
+    cli,
+    free_port,
+    read_metrics,
+    read_summary,
+    terminate,
+    wait_for,
+)
+
+METRIC_FIELDS = {
+    "update", "timesteps", "wall_s", "eval_return", "batch_return_mean", "delayed_fraction",
+    "mean_staleness", "discarded", "rejected", "workers",
+}
+SUMMARY_FIELDS = {
+    "env", "method", "seed", "timesteps", "updates", "wall_s", "env_steps_per_s",
+    "final_eval_return", "discarded", "rejected",
+}
+
+
+@pytest.mark.slow
+def test_serve_with_local_workers_and_a_late_worker(tmp_path):
+    port = free_port()
+    run_dir = tmp_path / "run"
+    learner = subprocess.Popen(
+        cli(
+            "dfd-learner", "serve", "--env", "InvertedPendulum-v5", "--local-workers", "2",
+            "--total-timesteps", "6e4", "--run-dir", str(run_dir), "--listen",
+            f"tcp/127.0.0.1:{port}", "--noise-size", str(SMALL_NOISE), "--batch-size", "20",
+            "--eval-every", "2", "--eval-episodes", "2", "--hidden", "16,16", "--seed", "5",
+        ),
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+    )
+    late = None
+    try:
+        assert wait_for(lambda: (run_dir / "metrics.jsonl").exists()
+                        and len(read_metrics(run_dir)) >= 3, timeout=120), "no updates"
+        # a worker that joins later needs nothing but the address (run id discovered)
+        late = subprocess.Popen(
+            cli("dfd-worker", "--connect", f"tcp/127.0.0.1:{port}", "--envs-per-proc", "2"),
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+        )
+        out, _ = learner.communicate(timeout=240)
+        assert learner.returncode == 0, out
+        late_out, _ = late.communicate(timeout=60)  # exits on the learner's end-of-run message
+        assert late.returncode == 0, late_out
+    finally:
+        for p in (learner, late):
+            if p is not None and p.poll() is None:
+                terminate(p)
+    metrics = read_metrics(run_dir)
+    rows = [m for m in metrics if "timesteps" in m]
+    assert rows and all(METRIC_FIELDS <= set(m) for m in rows)
+    summary = read_summary(run_dir)
+    assert SUMMARY_FIELDS <= set(summary)
+    assert summary["env"] == "InvertedPendulum-v5" and summary["method"] == "dfd"
+    assert summary["timesteps"] >= 60_000 and summary["updates"] == rows[-1]["update"]
+    assert max(m["workers"] for m in rows) == 3, "the late worker never joined"
+    # its records were used: it reports episodes sent, and the learner counted them
+    sent = [line for line in late_out.splitlines() if "episodes sent" in line]
+    assert sent and int(sent[-1].split(": ")[-1].split()[0]) > 0, late_out
+    assert summary["results_by_worker"] and len(summary["results_by_worker"]) == 3
+    assert all(n > 0 for n in summary["results_by_worker"].values())
+    config = tomllib.loads((run_dir / "config.toml").read_text())
+    assert config["env"] == "InvertedPendulum-v5" and config["local-workers"] == 2
+    assert (run_dir / "checkpoint.npz").exists()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--env", "NoSuchEnv-v9"], "--env"),
+        (["--sigma", "-0.1"], "--sigma"),
+        (["--batch-size", "0"], "--batch-size"),
+        (["--env", "CartPole-v1"], "Box"),
+        (["--method", "ppo"], "--method"),
+        (["--total-timesteps", "lots"], "count"),
+    ],
+)
+def test_invalid_options_exit_2_with_one_line(tmp_path, args, message):
+    t0 = time.monotonic()
+    out = subprocess.run(
+        cli("dfd-learner", "serve", "--run-dir", str(tmp_path / "r"), "--local-workers", "2", *args),
+        capture_output=True, text=True, timeout=60,
+    )
+    assert out.returncode == 2, out.stderr
+    lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and message in lines[0], out.stderr
+    assert not (tmp_path / "r").exists(), "nothing may be created for invalid options"
+    assert time.monotonic() - t0 < 60
+
+
+def test_options_from_toml_env_and_flags(tmp_path):
+    """Precedence: command line > DFD_* variable > --config file > default."""
+    from typer.testing import CliRunner
+
+    from dfd.learner import cli as learner_cli
+
+    seen = {}
+
+    def fake_serve(opts):
+        seen["opts"] = opts
+        return 0
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('sigma = 0.05\nbatch-size = 8\nenv = "InvertedPendulum-v5"\nlr = 0.5\n')
+    import dfd.learner.service as service
+
+    orig = service.serve
+    service.serve = fake_serve
+    try:
+        res = CliRunner().invoke(
+            learner_cli.app,
+            ["serve", "--config", str(cfg), "--batch-size", "12", "--total-timesteps", "3_000_000"],
+            env={"DFD_LR": "0.2"},
+        )
+    finally:
+        service.serve = orig
+    assert res.exit_code == 0, res.output
+    o = seen["opts"]
+    assert (o.sigma, o.batch_size, o.lr, o.env) == (0.05, 12, 0.2, "InvertedPendulum-v5")
+    assert o.total_timesteps == 3_000_000
+
+
+def test_help_explains_every_option():
+    out = subprocess.run(cli("dfd-learner", "serve", "--help"), capture_output=True, text=True,
+                         timeout=60, env={"COLUMNS": "200", "PATH": "/usr/bin:/bin",
+                                          "PYTHONPATH": ":".join(sys.path)})
+    assert out.returncode == 0
+    for flag in ("--env", "--method", "--total-timesteps", "--batch-size", "--sigma", "--lr",
+                 "--optimizer", "--max-staleness", "--policy", "--hidden", "--eval-episodes",
+                 "--eval-every", "--run-dir", "--listen", "--local-workers", "--resume",
+                 "--config", "--zenoh-config", "--seed"):
+        assert flag in out.stdout, flag

@@ -1,0 +1,66 @@
+"""A real learner and two real workers (Zenoh over TCP on 127.0.0.1) train InvertedPendulum-v5.
+
+InvertedPendulum-v5 pays +1 per step while the pole is up, for at most 1000 steps. The initial
+policy (normc init, output layer scaled to 0.01: nearly zero force) keeps the pole up for only a
+handful of steps (the test measures it: the first evaluation), so an evaluation return of several
+hundred means the policy learned to balance. DFD gets a longer budget and a high bar; FD and ES a
+shorter run that must still clearly improve on the initial policy.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from tests.integration.helpers import (
+    LearnerThread,
+    WorkerThread,
+    free_port,
+    learner_options,
+    read_metrics,
+    read_summary,
+    worker_options,
+)
+
+CASES = [
+    # method, budget (timesteps), required final eval return
+    pytest.param("dfd", 120_000, 300.0, id="dfd"),
+    pytest.param("fd", 40_000, 40.0, id="fd"),
+    pytest.param("es", 40_000, 40.0, id="es"),
+]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("method", "budget", "threshold"), CASES)
+def test_learner_and_two_workers_train(tmp_path, method, budget, threshold):
+    port = free_port()
+    opts = learner_options(
+        tmp_path, port, method=method, total_timesteps=budget, batch_size=20,
+        eval_episodes=4, eval_every=2, seed=3, policy="gaussian-mlp", hidden=(16, 16),
+    )
+    learner = LearnerThread(opts).start()
+    workers = [
+        WorkerThread(worker_options(port, envs_per_proc=2, seed=10 * i), i).start() for i in range(2)
+    ]
+    try:
+        assert learner.join(timeout=240) == 0
+    finally:
+        for w in workers:
+            w.stop()
+    summary = read_summary(opts.resolved_run_dir)
+    metrics = read_metrics(opts.resolved_run_dir)
+    assert summary["completed"] is True
+    assert summary["timesteps"] >= budget
+    assert summary["updates"] == max(m["update"] for m in metrics if "timesteps" in m)
+    evals = [m["eval_return"] for m in metrics if m.get("eval_return") is not None]
+    assert len(evals) >= 3, "evaluation episodes did not reach the learner"
+    first = evals[0]
+    assert summary["final_eval_return"] is not None
+    assert summary["final_eval_return"] >= threshold, (first, evals[-5:])
+    assert summary["final_eval_return"] > 2 * first
+    assert max(m["workers"] for m in metrics if "workers" in m) == 2
+    if method == "dfd":
+        assert any(m["delayed_fraction"] > 0 for m in metrics if "delayed_fraction" in m)
+    else:
+        assert summary["discarded"] > 0 or all(
+            m["delayed_fraction"] == 0 for m in metrics if "delayed_fraction" in m
+        )
