@@ -233,7 +233,7 @@ def test_non_finite_or_nonpositive_payload_values_rejected(arrays: tuple, messag
 
 
 def test_decompression_bomb_is_stopped_at_the_declared_size() -> None:
-    bomb = zlib.compress(b"\x00" * (256 * 2**20), 9)  # 256 MiB of zeros in ~250 KB
+    bomb = zlib.compress(b"\x00" * (64 * 2**20), 9)  # 64 MiB of zeros in ~64 KB
     data = _message(bomb, 10, 2)
     tracemalloc.start()
     try:
