@@ -10,12 +10,13 @@ Contents depend only on ``(seed, size)``. The table is generated in chunks of
 ``np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, k])))`` with
 ``standard_normal(dtype=np.float32)``, the last chunk truncated. Chunks are independent, so they are
 generated in parallel (numpy releases the GIL while filling), and a prefix of the table never
-depends on its total size. The bit generators are stable across platforms; :meth:`NoiseTable.digest`
-fingerprints the contents should two hosts' numpy builds ever need to be compared.
+depends on its total size. PCG64's stream is fixed across platforms, but NumPy does not promise
+that ``Generator.standard_normal``'s algorithm never changes between releases (NEP 19), so
+:meth:`NoiseTable.digest` fingerprints the contents for comparing hosts with different numpy builds.
 
 Size. ES (Salimans et al. 2017) used 250M float32 (1 GB) per host. The default here is
 ``2**26`` float32 = 256 MiB: all worker processes on a host map one copy (a file in ``/dev/shm``,
-shared through the page cache), so the cost is per host, not per process, and it builds in about a
+shared through the page cache), so the cost is per host, not per process, and it builds in under a
 second on two cores. With d up to ~10^6 parameters, 2**26 − 10^6 ≈ 6.6·10^7 distinct offsets remain.
 Slices with nearby offsets overlap, which is harmless: offsets are drawn independently, an
 overlapping slice is a shifted copy whose entries land in other coordinates (E[ε_i·ε_j] = 0 for

@@ -182,3 +182,15 @@ def test_sampled_offsets_cover_every_valid_offset_uniformly() -> None:
         t.sample_offset(np.random.default_rng(0), 51)
     with pytest.raises(ProtocolError):
         t.sample_offset(np.random.default_rng(0), 0)
+
+
+def test_contents_pinned_across_hosts_and_numpy_releases() -> None:
+    """A test vector, not a result of this code: the table is a cross-host contract.
+
+    Learner and workers on different machines (and numpy builds) must hold the same table. If
+    numpy ever changes ``standard_normal``'s algorithm, this fails here rather than as silently
+    wrong gradients in a mixed-version cluster. Recorded with numpy 2.4 on x86-64.
+    """
+    t = NoiseTable.in_memory(123, 2**20 + 7)
+    assert t.digest() == "b58979d6b34fee2479cf819d26963d8d"
+    assert t.data[:3].tolist() == [-0.03328682482242584, 1.1667463779449463, -0.5064895153045654]
