@@ -28,6 +28,7 @@ from gymnasium.wrappers import OrderEnforcing, PassiveEnvChecker, TimeLimit
 __all__ = ["VecEnv", "make_vec_env"]
 
 _QPOS_QVEL = int(mujoco.mjtState.mjSTATE_QPOS) | int(mujoco.mjtState.mjSTATE_QVEL)
+_INTEGRATION = int(mujoco.mjtState.mjSTATE_INTEGRATION)
 
 # Wrappers gym.make adds that change nothing an episode returns; past them the unwrapped env is
 # stepped directly (the time limit is applied here).
@@ -157,6 +158,25 @@ class _MujocoVecEnv(VecEnv):
         self._ctrl_cost = np.zeros(K, np.float32)
         self._ctrl_sq = np.zeros((K, self.act_dim), np.float32)
         self._tmp = np.zeros(K, np.float64)
+        # the integration state mj_resetData leaves (time 0, zero controls, forces, warmstart)
+        fresh = mujoco.MjData(u.model)
+        mujoco.mj_resetData(u.model, fresh)
+        self._reset_state = np.zeros(mujoco.mj_stateSize(u.model, _INTEGRATION), np.float64)
+        mujoco.mj_getState(u.model, fresh, self._reset_state, _INTEGRATION)
+
+    def _reset(self, k: int, seed: int | None) -> np.ndarray:
+        # MujocoEnv.reset is: seed np_random, mj_resetData, reset_model (noise, set_state with
+        # mj_forward, _get_obs). mj_resetData clears all of mjData (half a megabyte, slow once
+        # the cache is cold); restoring the integration state it leaves is equivalent, since
+        # mj_forward and mj_step read nothing else. _get_obs reads no other field either, except
+        # Ant's cfrc_ext (see _AntVecEnv).
+        u = self._envs[k]
+        if seed is not None:
+            gym.Env.reset(u, seed=seed)
+        mujoco.mj_setState(self._models[k], self._datas[k], self._reset_state, _INTEGRATION)
+        obs = u.reset_model()
+        self._read_state(k)
+        return obs
 
     def _read_state(self, k: int) -> None:
         mujoco.mj_getState(self._models[k], self._datas[k], self._state_rows[k], _QPOS_QVEL)
@@ -218,11 +238,6 @@ class _PlanarVecEnv(_MujocoVecEnv):
         self._healthy = np.zeros(K, bool)
         self._x_prev = np.zeros(K, np.float64)
 
-    def _reset(self, k: int, seed: int | None) -> np.ndarray:
-        obs, _ = self._envs[k].reset(seed=seed)
-        self._read_state(k)
-        return obs
-
     def _step(self, actions: np.ndarray) -> None:
         st, nq = self._state, self._nq
         np.copyto(self._x_prev, st[:, 0])
@@ -246,9 +261,8 @@ class _PlanarVecEnv(_MujocoVecEnv):
         r = self.reward
         np.subtract(st[:, 0], self._x_prev, out=r)
         np.divide(r, self._dt, out=r)
-        np.multiply(r, self._fw, out=r)
-        np.multiply(self._healthy, self._hr, out=self._tmp)
-        np.add(r, self._tmp, out=r)
+        _scale(r, self._fw)
+        _add_bonus(r, self._healthy, self._hr, self._tmp)
         np.subtract(r, self._control_cost(actions, self._cw), out=r)
         if self._term_unhealthy:
             np.logical_not(self._healthy, out=self.terminated)
@@ -275,11 +289,6 @@ class _HalfCheetahVecEnv(_MujocoVecEnv):
         self._p0 = 1 if u._exclude_current_positions_from_observation else 0
         self._x_prev = np.zeros(self.num_envs, np.float64)
 
-    def _reset(self, k: int, seed: int | None) -> np.ndarray:
-        obs, _ = self._envs[k].reset(seed=seed)
-        self._read_state(k)
-        return obs
-
     def _step(self, actions: np.ndarray) -> None:
         st = self._state
         np.copyto(self._x_prev, st[:, 0])
@@ -289,7 +298,7 @@ class _HalfCheetahVecEnv(_MujocoVecEnv):
         r = self.reward
         np.subtract(st[:, 0], self._x_prev, out=r)
         np.divide(r, self._dt, out=r)
-        np.multiply(r, self._fw, out=r)
+        _scale(r, self._fw)
         np.subtract(r, self._control_cost(actions, self._cw), out=r)
 
 
@@ -330,9 +339,10 @@ class _AntVecEnv(_MujocoVecEnv):
         self._xy[k] = self._xy_views[k]
 
     def _reset(self, k: int, seed: int | None) -> np.ndarray:
-        obs, _ = self._envs[k].reset(seed=seed)
-        self._read_state(k)
-        return obs
+        # mj_resetData zeroes cfrc_ext, which mj_forward does not compute and the reset
+        # observation reads
+        self._cfrc_views[k][:] = 0.0
+        return super()._reset(k, seed)
 
     def _step_sims(self, actions: np.ndarray) -> None:
         step, rne, get = mujoco.mj_step, mujoco.mj_rnePostConstraint, mujoco.mj_getState
@@ -374,9 +384,8 @@ class _AntVecEnv(_MujocoVecEnv):
         r = self.reward
         np.subtract(self._xy[:, 0], self._xy_prev[:, 0], out=r)
         np.divide(r, self._dt, out=r)
-        np.multiply(r, self._fw, out=r)
-        np.multiply(self._healthy, self._hr, out=self._tmp)
-        np.add(r, self._tmp, out=r)
+        _scale(r, self._fw)
+        _add_bonus(r, self._healthy, self._hr, self._tmp)
         cc = self._contact_cost
         np.square(cf, out=cf)  # cf is rebuilt from cfrc at the next step
         np.sum(self._cf_flat, axis=1, out=cc)
@@ -387,6 +396,21 @@ class _AntVecEnv(_MujocoVecEnv):
             np.logical_not(self._healthy, out=self.terminated)
         else:
             self.terminated[:] = False
+
+
+def _scale(r: np.ndarray, w: float) -> None:
+    """r *= w (skipped for w = 1, where it changes no bit)."""
+    if w != 1.0:
+        np.multiply(r, w, out=r)
+
+
+def _add_bonus(r: np.ndarray, healthy: np.ndarray, w: float, tmp: np.ndarray) -> None:
+    """r += healthy * w, the healthy bonus (for w = 1 the bool itself adds 1.0 or 0.0)."""
+    if w == 1.0:
+        np.add(r, healthy, out=r)
+    else:
+        np.multiply(healthy, w, out=tmp)
+        np.add(r, tmp, out=r)
 
 
 def _fast_paths() -> dict[type, type[VecEnv]]:

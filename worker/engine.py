@@ -1,0 +1,430 @@
+"""The worker's rollout engine: K environments in lockstep, one batched forward pass per step.
+
+Paper, Algorithm 2 (DFD Worker), without the wait: every slot runs episodes back to back, each on
+α = θ_u + σε (ES: the antithetic pair θ_u ± σε, §2.2) formed once when the episode starts, from
+the newest θ the process holds, and yields one ``Result(R(α), seed, T, u)`` (§3.2) when it ends.
+Evaluation episodes of θ_u itself (mean action, ``seed=None``) run when a θ message asks for them
+(its ``eval_quota``). Observations are standardized with the message's mean/std and clipped to
+±obs_clip (appendix A.2), exactly as :func:`dfd.protocol.normalizer.normalize` does.
+
+Speed is the simulator's. The K slots hold K *different* parameter vectors stacked in one (K, d)
+array, so each layer of the policy is one ``np.matmul`` over (K, 1, in) @ (K, in, out): numpy runs
+the same per-row BLAS call as :func:`dfd.protocol.policy.forward` on one observation, so actions
+are bit for bit those of :class:`~dfd.protocol.policy.Policy`. The environments are stepped by
+:mod:`dfd.worker.fastenv` (gymnasium's semantics, MuJoCo stepped directly). The hot loop only
+writes into preallocated buffers; raw observations are buffered and pushed into the running
+statistics in blocks, never per step per slot.
+
+Random streams, all derived from the engine's ``seed`` (:func:`rng_for`, :func:`reset_seed`):
+noise-table offsets; Gaussian action noise, one (K, A) float32 block per step, so that with K = 1
+the stream is exactly a plain ``Policy.act(obs, rng)`` loop's; and each slot's first reset seed
+(later resets continue the slot env's own generator, as a plain gymnasium loop does).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from dfd.protocol.noise import NoiseTable
+from dfd.protocol.normalizer import RunningStat
+from dfd.protocol.policy import PolicySpec
+from dfd.protocol.records import Result, signed_seed
+from dfd.worker.fastenv import VecEnv, make_vec_env
+
+if TYPE_CHECKING:
+    from dfd.protocol.codec import ThetaMessage
+
+__all__ = [
+    "DEFAULT_ENVS_PER_PROC",
+    "STAT_BLOCK_STEPS",
+    "BatchedPolicy",
+    "Engine",
+    "EngineCounters",
+    "reset_seed",
+    "rng_for",
+]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_ENVS_PER_PROC = 16
+"""Environments per worker process (the CLI's ``--envs-per-proc``). Chosen by measurement with
+``bench/worker_throughput.py``; see docs/performance.md."""
+
+STAT_BLOCK_STEPS = 64
+"""Lockstep iterations of raw observations buffered before one ``RunningStat.push_batch``."""
+
+_STREAMS = {"offsets": 0, "actions": 1}
+_RESETS = 2
+
+
+def rng_for(seed: int, stream: str) -> np.random.Generator:
+    """The engine's generator for ``stream``: "offsets" (noise-table offsets) or "actions"."""
+    key = _STREAMS[stream]
+    return np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=(key,))))
+
+
+def reset_seed(seed: int, slot: int) -> int:
+    """The seed of slot ``slot``'s first ``env.reset``; its later resets pass no seed."""
+    ss = np.random.SeedSequence(seed, spawn_key=(_RESETS, slot))
+    return int(ss.generate_state(1, np.uint32)[0])
+
+
+class BatchedPolicy:
+    """K policies of one spec, row k of :attr:`params` (K, d) float32 being policy k's θ.
+
+    :meth:`forward` and :meth:`act` equal :func:`dfd.protocol.policy.forward` and
+    :func:`dfd.protocol.policy.actions` applied row by row, bit for bit; the Gaussian noise of
+    :meth:`act` is one ``rng.standard_normal((K, A), dtype=float32)`` draw, i.e. the rows' draws in
+    row order. Results are written to internal buffers, valid until the next call.
+    """
+
+    def __init__(
+        self, spec: PolicySpec, num: int, act_low: np.ndarray, act_high: np.ndarray
+    ) -> None:
+        self.spec = spec
+        K, A = num, spec.act_dim
+        self.params = np.zeros((K, spec.num_params), np.float32)
+        self._layers: list[tuple[np.ndarray, np.ndarray | None, np.ndarray]] = []
+        for (w, b), (fan_in, fan_out) in zip(spec.param_slices(), spec.layer_shapes(), strict=True):
+            W = self.params[:, w].reshape(K, fan_in, fan_out)  # views; each row is contiguous
+            B = None if b is None else self.params[:, b].reshape(K, 1, fan_out)
+            self._layers.append((W, B, np.zeros((K, 1, fan_out), np.float32)))
+        self._x = np.zeros((K, 1, spec.obs_dim), np.float32)
+        self.x = self._x.reshape(K, spec.obs_dim)
+        """The (K, obs_dim) float32 input buffer :meth:`forward` reads when given None."""
+        self._out = self._layers[-1][2].reshape(K, spec.out_dim)
+        self._tanh = spec.kind != "linear"
+        self._gaussian = spec.kind == "gaussian-mlp"
+        self._act = np.zeros((K, A), np.float32)
+        self._var = np.zeros((K, A), np.float32)
+        self._z = np.zeros((K, A), np.float32)
+        self._low = np.broadcast_to(np.asarray(act_low, np.float32), (A,)).copy()
+        self._high = np.broadcast_to(np.asarray(act_high, np.float32), (A,)).copy()
+
+    def forward(self, obs_norm: np.ndarray | None = None) -> np.ndarray:
+        """Outputs (K, out_dim) for normalized observations (K, obs_dim), or for :attr:`x`."""
+        if obs_norm is not None:
+            np.copyto(self.x, obs_norm, casting="same_kind")
+        x = self._x
+        for W, B, h in self._layers:
+            np.matmul(x, W, out=h)
+            if B is not None:
+                np.add(h, B, out=h)
+            if self._tanh:
+                np.tanh(h, out=h)
+            x = h
+        return self._out
+
+    def act(
+        self, out: np.ndarray, rng: np.random.Generator, explore: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Actions (K, A) from outputs ``out``; ``explore`` (K, 1) bool False = mean action.
+
+        Deterministic kinds ignore ``rng``; "gaussian-mlp" draws z for every row either way.
+        """
+        a = self._act
+        A = a.shape[1]
+        if self._gaussian:
+            np.copyto(a, out[:, :A])
+            v = self._var
+            np.add(out[:, A:], np.float32(1.0), out=v)
+            np.multiply(v, np.float32(0.5), out=v)
+            np.sqrt(v, out=v)
+            rng.standard_normal(dtype=np.float32, out=self._z)
+            np.multiply(v, self._z, out=v)
+            if explore is None:
+                np.add(a, v, out=a)
+            else:
+                np.add(a, v, out=a, where=explore)
+        else:
+            np.copyto(a, out)
+        np.maximum(a, self._low, out=a)  # = np.clip for low <= high, NaN kept
+        np.minimum(a, self._high, out=a)
+        return a
+
+
+@dataclass
+class EngineCounters:
+    """What the engine did, and what it had to drop (never silently)."""
+
+    episodes: int = 0
+    """Training episodes finished (Results made)."""
+    eval_episodes: int = 0
+    """Evaluation episodes finished (Results made)."""
+    nonfinite_returns: int = 0
+    """Episodes whose return was NaN or infinite: dropped, no Result is made."""
+    broken_pairs: int = 0
+    """Antithetic pairs whose −ε half was not run because θ changed after the +ε half ended."""
+
+
+class _Slot:
+    """Bookkeeping of one lockstep slot (its arrays live in the engine)."""
+
+    __slots__ = ("evaluation", "norm", "offset", "pair", "seed", "seeded", "sign", "update")
+
+    def __init__(self) -> None:
+        self.norm: object = None  # the θ message whose normalization the slot's rows hold
+        self.seeded = False  # its env had its first, seeded reset
+        self.evaluation = False
+        self.offset = 0
+        self.sign = 1
+        self.seed: int | None = None
+        self.update = 0
+        self.pair: tuple[int, int] | None = None  # (offset, θ generation) of a pending −ε half
+
+
+class Engine:
+    """Runs episodes forever in ``num_envs`` lockstep slots; see the module docstring."""
+
+    def __init__(
+        self,
+        *,
+        env_id: str,
+        env_kwargs: dict,
+        spec: PolicySpec,
+        noise: NoiseTable,
+        sigma: float,
+        num_envs: int,
+        seed: int,
+        antithetic: bool = False,
+        max_episode_steps: int | None = None,
+    ) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
+        sigma = float(sigma)
+        if not np.isfinite(sigma) or sigma < 0:
+            raise ValueError(f"sigma must be finite and >= 0, got {sigma}")
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            raise ValueError(f"seed must be an int >= 0, got {seed!r}")
+        self.spec = spec
+        self.noise = noise
+        self.sigma = sigma
+        self.antithetic = bool(antithetic)
+        self.seed = seed
+        self.counters = EngineCounters()
+        self._d = spec.num_params
+        self._sigma32 = np.float32(sigma)
+        vec = make_vec_env(env_id, env_kwargs, num_envs, max_episode_steps)
+        self._vec: VecEnv | None = vec
+        try:
+            if (vec.obs_dim, vec.act_dim) != (spec.obs_dim, spec.act_dim):
+                raise ValueError(
+                    f"{env_id} has obs_dim {vec.obs_dim} and act_dim {vec.act_dim}, but the policy "
+                    f"spec has {spec.obs_dim} and {spec.act_dim}"
+                )
+            self._policy = BatchedPolicy(spec, num_envs, vec.act_low, vec.act_high)
+        except BaseException:
+            vec.close()
+            raise
+        K, n_obs = num_envs, spec.obs_dim
+        # per-slot normalization of the θ message each episode started on (float64, so the
+        # arithmetic is normalize()'s whatever the observation dtype)
+        self._obs_mean = np.zeros((K, n_obs), np.float64)
+        self._obs_std = np.ones((K, n_obs), np.float64)
+        self._obs_lo = np.zeros((K, 1), np.float64)
+        self._obs_hi = np.zeros((K, 1), np.float64)
+        self._norm = np.zeros((K, n_obs), np.float64)
+        self._explore = np.zeros((K, 1), bool)  # False on evaluation slots (mean action)
+        self._ret = np.zeros(K, np.float64)
+        self._done = np.zeros(K, bool)
+        self._stat_buf = np.zeros((STAT_BLOCK_STEPS, K, n_obs), np.float64)
+        self._stat_n = 0
+        self._stat = RunningStat(n_obs)
+        self._offset_rng = rng_for(seed, "offsets")
+        self._action_rng = rng_for(seed, "actions")
+        self._slots = [_Slot() for _ in range(K)]
+        self._free = list(range(K))  # slots whose next episode starts at the next step
+        self._msg: ThetaMessage | None = None
+        self._msg_key: tuple[int, int] | None = None
+        self._generation = 0  # bumped by every new θ message
+        self._evals: deque[list] = deque()  # [message, evaluation episodes still to start]
+        self._env_steps = 0
+        self._busy_s = 0.0
+
+    # ------------------------------------------------------------------ interface
+
+    @property
+    def num_envs(self) -> int:
+        return len(self._slots)
+
+    @property
+    def env_steps(self) -> int:
+        """Environment steps run so far (training and evaluation)."""
+        return self._env_steps
+
+    @property
+    def busy_s(self) -> float:
+        """Seconds spent inside :meth:`step_many` (stepping and evaluating)."""
+        return self._busy_s
+
+    @property
+    def fast(self) -> bool:
+        """True when the MuJoCo fast path steps the environments."""
+        return self._vec is not None and self._vec.fast
+
+    def set_theta(self, msg: ThetaMessage) -> None:
+        """Make ``msg`` the newest θ: episodes that start from now on use it.
+
+        Its ``eval_quota`` evaluation episodes are queued once per (incarnation, update): the same
+        message again changes nothing. Queued evaluations of older messages still run, on their θ.
+        """
+        key = (int(msg.incarnation), int(msg.update))
+        if key == self._msg_key:
+            return
+        self._check_message(msg)
+        self._msg, self._msg_key = msg, key
+        self._generation += 1
+        if msg.eval_quota > 0:
+            self._evals.append([msg, int(msg.eval_quota)])
+
+    def step_many(self, max_steps: int) -> list[Result]:
+        """Advance all slots together for up to ``max_steps`` steps.
+
+        Returns the Results of the episodes that ended at the first step where any did, or ``[]``
+        after ``max_steps`` steps with none ending. Slots whose episode ended start their next
+        episode, on the newest θ, at the next step.
+        """
+        if self._msg is None:
+            raise RuntimeError("step_many before set_theta: the engine has no θ to run")
+        if self._vec is None:
+            raise RuntimeError("step_many after close")
+        t0 = time.perf_counter()
+        try:
+            for _ in range(max_steps):
+                if self._free:
+                    for k in self._free:
+                        self._start(k, self._slots[k])
+                    self._free.clear()
+                self._step()
+                if self._done.any():
+                    return self._finish(np.flatnonzero(self._done).tolist())
+            return []
+        finally:
+            self._busy_s += time.perf_counter() - t0
+
+    def take_obs_delta(self) -> RunningStat:
+        """Statistics of the raw observations the policy acted on since the last call."""
+        self._flush_stats()
+        return self._stat.delta_and_reset()
+
+    def close(self) -> None:
+        if self._vec is not None:
+            self._vec.close()
+            self._vec = None
+
+    def __enter__(self) -> Engine:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ episodes
+
+    def _check_message(self, msg: ThetaMessage) -> None:
+        for name, arr, n in (
+            ("theta", msg.theta, self._d),
+            ("obs_mean", msg.obs_mean, self.spec.obs_dim),
+            ("obs_std", msg.obs_std, self.spec.obs_dim),
+        ):
+            if arr.shape != (n,) or arr.dtype != np.float32:
+                raise ValueError(
+                    f"θ message {msg.update}: {name} is {arr.dtype} {arr.shape}, this engine's "
+                    f"policy needs float32 ({n},)"
+                )
+
+    def _start(self, k: int, slot: _Slot) -> None:
+        """Start slot k's next episode: the −ε half of its pair, an evaluation, or a new α."""
+        msg = self._msg
+        vec = self._vec
+        assert msg is not None and vec is not None
+        pair, slot.pair = slot.pair, None
+        if pair is not None and pair[1] != self._generation:
+            self.counters.broken_pairs += 1
+            pair = None
+        params = self._policy.params[k]
+        if pair is None and self._evals:
+            entry = self._evals[0]
+            msg = entry[0]
+            entry[1] -= 1
+            if entry[1] == 0:
+                self._evals.popleft()
+            slot.evaluation, slot.seed = True, None
+            params[:] = msg.theta
+        else:
+            if pair is not None:
+                slot.offset, slot.sign = pair[0], -1
+            else:
+                slot.offset, slot.sign = self.noise.sample_offset(self._offset_rng, self._d), 1
+                if self.antithetic:
+                    slot.pair = (slot.offset, self._generation)
+            slot.evaluation = False
+            slot.seed = signed_seed(slot.offset, slot.sign)
+            # α = θ + (sign σ) ε, once per episode, into this slot's row of the stacked weights
+            sigma = self._sigma32 if slot.sign == 1 else -self._sigma32
+            np.multiply(self.noise.get(slot.offset, self._d), sigma, out=params)
+            np.add(params, msg.theta, out=params)
+        slot.update = msg.update
+        self._explore[k] = not slot.evaluation
+        if slot.norm is not msg:
+            self._obs_mean[k] = msg.obs_mean
+            self._obs_std[k] = msg.obs_std
+            self._obs_lo[k] = -msg.obs_clip
+            self._obs_hi[k] = msg.obs_clip
+            slot.norm = msg
+        self._ret[k] = 0.0
+        vec.reset(k, None if slot.seeded else reset_seed(self.seed, k))
+        slot.seeded = True
+
+    def _finish(self, ks: list[int]) -> list[Result]:
+        vec = self._vec
+        assert vec is not None
+        out: list[Result] = []
+        for k in ks:
+            slot = self._slots[k]
+            self._free.append(k)
+            ret = float(self._ret[k])
+            if not np.isfinite(ret):
+                self.counters.nonfinite_returns += 1
+                log.warning("dropped an episode with a non-finite return (%r)", ret)
+                continue
+            out.append(Result(ret, slot.seed, int(vec.elapsed[k]), slot.update))
+            if slot.evaluation:
+                self.counters.eval_episodes += 1
+            else:
+                self.counters.episodes += 1
+        return out
+
+    # ------------------------------------------------------------------ the hot loop
+
+    def _step(self) -> None:
+        vec = self._vec
+        assert vec is not None
+        obs = vec.obs
+        self._stat_buf[self._stat_n] = obs
+        self._stat_n += 1
+        if self._stat_n == STAT_BLOCK_STEPS:
+            self._flush_stats()
+        # normalize(): clip((obs − mean) / std, ±clip) in float64, then float32 policy input
+        n = self._norm
+        np.subtract(obs, self._obs_mean, out=n)
+        np.divide(n, self._obs_std, out=n)
+        np.maximum(n, self._obs_lo, out=n)
+        np.minimum(n, self._obs_hi, out=n)
+        pol = self._policy
+        np.copyto(pol.x, n, casting="same_kind")
+        a = pol.act(pol.forward(), self._action_rng, self._explore)
+        vec.step(a)
+        np.add(self._ret, vec.reward, out=self._ret)
+        np.logical_or(vec.terminated, vec.truncated, out=self._done)
+        self._env_steps += len(self._slots)
+
+    def _flush_stats(self) -> None:
+        if self._stat_n:
+            self._stat.push_batch(self._stat_buf[: self._stat_n].reshape(-1, self.spec.obs_dim))
+            self._stat_n = 0
