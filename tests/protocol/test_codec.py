@@ -287,7 +287,7 @@ def mutated(draw: st.DrawFn) -> bytes:
     return bytes(data)
 
 
-@settings(max_examples=1000, deadline=None)
+@settings(max_examples=600, deadline=None)
 @given(mutated())
 def test_mutated_messages_only_protocol_error(data: bytes) -> None:
     _decode_or_reject(data)

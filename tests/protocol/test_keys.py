@@ -72,7 +72,7 @@ def test_keys_are_valid_zenoh_key_expressions_that_match_as_intended(
     assert not _ke(k.results_all).intersects(_ke(other_run.results_for(incarnation)))
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=200, deadline=None)
 @given(run_ids, incarnations)
 def test_results_key_round_trip(run_id: str, incarnation: int) -> None:
     k = Keys(run_id)

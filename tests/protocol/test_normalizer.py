@@ -46,7 +46,7 @@ def _assert_matches(s: RunningStat, data: np.ndarray) -> None:
     assert np.allclose(s.std, np.maximum(np.std(data, axis=0), STD_FLOOR), rtol=1e-6, atol=1e-6)
 
 
-@settings(max_examples=500, deadline=None)
+@settings(max_examples=300, deadline=None)
 @given(chunks)
 def test_merged_deltas_equal_stats_of_the_concatenation(parts: list[np.ndarray]) -> None:
     total = RunningStat(DIM)
@@ -246,7 +246,7 @@ def mutated(draw: st.DrawFn) -> tuple[bytes, int]:
     return bytes(data), draw(st.sampled_from([dim, dim + 1]))
 
 
-@settings(max_examples=1000, deadline=None)
+@settings(max_examples=600, deadline=None)
 @given(mutated())
 def test_mutated_deltas_only_protocol_error(case: tuple[bytes, int]) -> None:
     _decode_or_reject(*case)

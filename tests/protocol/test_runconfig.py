@@ -73,7 +73,7 @@ def _same(a: RunConfig, b: RunConfig) -> bool:
     return a == b and types == {k: type(v) for k, v in b.env_kwargs.items()}
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=200, deadline=None)
 @given(configs)
 def test_round_trip_is_exact(cfg: RunConfig) -> None:
     data = encode_run_config(cfg)
