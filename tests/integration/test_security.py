@@ -24,12 +24,13 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from dfd.protocol.keys import DISCOVER_CONFIG, Keys
 from dfd.protocol.zenoh_config import build_config
 from tests.conftest import generate_certs
 
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy" / "zenoh"
 CREDENTIALS = DEPLOY / "credentials.example.txt"
-RUN = "dfd/sec"
+K = Keys("sec")
 WAIT_S = 5.0  # upper bound for anything that should arrive
 QUIET_S = 1.5  # how long something that must not arrive is given to arrive anyway
 
@@ -63,11 +64,19 @@ class Inbox:
             return True
 
 
-def put_until(session: zenoh.Session, key: str, payload: bytes, inbox: Inbox) -> bool:
-    """Put until `inbox` has the payload: declarations take a moment to reach the other side."""
+def put_until(
+    sender: zenoh.Session | zenoh.Publisher, key: str | None, payload: bytes, inbox: Inbox
+) -> bool:
+    """Put until `inbox` has the payload: declarations take a moment to reach the other side.
+
+    `sender` is a session (with `key`) or a publisher (`key` None).
+    """
     deadline = time.monotonic() + WAIT_S
     while time.monotonic() < deadline:
-        session.put(key, payload)
+        if key is None:
+            sender.put(payload)
+        else:
+            sender.put(key, payload)
         if inbox.wait_for(payload, 0.1):
             return True
     return False
@@ -124,7 +133,7 @@ def worker_auth(port: int, **overrides: object) -> zenoh.Config:
 
 
 def serve_config(learner: zenoh.Session) -> None:
-    learner.declare_queryable(f"{RUN}/config", lambda q: q.reply(q.key_expr, b"run-config"))
+    learner.declare_queryable(K.config, lambda q: q.reply(q.key_expr, b"run-config"))
 
 
 # ------------------------------------------------------------------ TLS
@@ -133,17 +142,17 @@ def serve_config(learner: zenoh.Session) -> None:
 def test_mtls_worker_puts_and_queries(tls_dir: Path, free_port: int, zenoh_session: Opener):
     learner = zenoh_session(learner_tls(tls_dir, free_port))
     results = Inbox()
-    learner.declare_subscriber(f"{RUN}/results/**", results)
+    learner.declare_subscriber(K.results_all, results)
     serve_config(learner)
 
     worker = zenoh_session(worker_tls(tls_dir, free_port))
     theta = Inbox()
-    worker.declare_subscriber(f"{RUN}/theta", theta)
+    worker.declare_subscriber(K.theta, theta)
 
-    assert put_until(worker, f"{RUN}/results/7", b"result", results)
-    assert (f"{RUN}/results/7", b"result") in results.items
-    assert get_payloads(worker, f"{RUN}/config") == [b"run-config"]
-    assert put_until(learner, f"{RUN}/theta", b"theta", theta)
+    assert put_until(worker, K.results_for(7), b"result", results)
+    assert (K.results_for(7), b"result") in results.items
+    assert get_payloads(worker, K.config) == [b"run-config"]
+    assert put_until(learner, K.theta, b"theta", theta)
 
 
 @pytest.mark.parametrize("mode", ["client", "peer"])
@@ -158,7 +167,7 @@ def test_worker_without_valid_client_cert_is_refused(
     """
     learner = zenoh_session(learner_tls(tls_dir, free_port))
     results = Inbox()
-    learner.declare_subscriber(f"{RUN}/results/**", results)
+    learner.declare_subscriber(K.results_all, results)
 
     overrides: dict[str, object] = {"mode": mode}
     if cert == "none":  # a plain TLS client
@@ -185,13 +194,13 @@ def test_worker_without_valid_client_cert_is_refused(
         rogue = zenoh_session(config)
         deadline = time.monotonic() + QUIET_S
         while time.monotonic() < deadline:
-            rogue.put(f"{RUN}/results/1", b"rogue")
+            rogue.put(K.results_for(1), b"rogue")
             time.sleep(0.1)
         assert list(rogue.info.peers_zid()) == []
         assert b"rogue" not in results.payloads()
 
     worker = zenoh_session(worker_tls(tls_dir, free_port))
-    assert put_until(worker, f"{RUN}/results/1", b"good", results)
+    assert put_until(worker, K.results_for(1), b"good", results)
     assert b"rogue" not in results.payloads()
 
 
@@ -201,12 +210,12 @@ def test_worker_without_valid_client_cert_is_refused(
 def test_user_password_right_credentials_deliver(free_port: int, zenoh_session: Opener):
     learner = zenoh_session(learner_auth(free_port))
     results = Inbox()
-    learner.declare_subscriber(f"{RUN}/results/**", results)
+    learner.declare_subscriber(K.results_all, results)
     serve_config(learner)
     # the shipped worker-auth.json5 and credentials.example.txt agree
     worker = zenoh_session(worker_auth(free_port))
-    assert put_until(worker, f"{RUN}/results/3", b"result", results)
-    assert get_payloads(worker, f"{RUN}/config") == [b"run-config"]
+    assert put_until(worker, K.results_for(3), b"result", results)
+    assert get_payloads(worker, K.config) == [b"run-config"]
 
 
 @pytest.mark.parametrize(
@@ -223,12 +232,12 @@ def test_user_password_wrong_or_missing_cannot_connect(
 ):
     learner = zenoh_session(learner_auth(free_port))
     results = Inbox()
-    learner.declare_subscriber(f"{RUN}/results/**", results)
+    learner.declare_subscriber(K.results_all, results)
     with pytest.raises(zenoh.ZError):
         zenoh_session(worker_auth(free_port, **credentials))
     # positive control: the learner is up and admits the right pair
     worker = zenoh_session(worker_auth(free_port))
-    assert put_until(worker, f"{RUN}/results/3", b"good", results)
+    assert put_until(worker, K.results_for(3), b"good", results)
 
 
 # ------------------------------------------------------------------ access control
@@ -238,13 +247,16 @@ def test_user_password_wrong_or_missing_cannot_connect(
 def test_acl_worker_cannot_publish_learner_keys(
     tls_dir: Path, free_port: int, zenoh_session: Opener, identity: str
 ):
-    """With deploy/zenoh/learner-acl.json5, an authenticated worker's allowed traffic flows and
-    its puts on θ, control, config and latest_theta, and its config queryable, reach nobody.
+    """With deploy/zenoh/learner-acl.json5, an authenticated worker's allowed traffic keeps
+    flowing, and its puts on θ, control, config and latest_theta, its deletion of θ and its config
+    queryable reach nobody.
 
-    Worker A misbehaves; worker B is an honest worker subscribed to θ and control. Messages on one
-    link keep their order, so once A's later allowed result has reached the learner, its earlier
-    puts have been delivered or dropped at the learner; and once the learner's later θ has reached
-    B, anything the learner forwarded to B before it has arrived.
+    The learner and worker A declare what the real transports declare (the learner's subscribers
+    on results, obs_stats and status; A's publishers), since the rules must also let those
+    declarations through. Worker A then misbehaves with plain session puts; worker B is an honest
+    worker. Messages on one link keep their order, so once A's later allowed result has reached
+    the learner, its earlier puts have been delivered or dropped there; and once the learner's
+    later θ has reached B, anything the learner forwarded to B before it has arrived.
     """
     if identity == "cert":
         learner_cfg = learner_tls(tls_dir, free_port, file="learner-acl.json5")
@@ -261,48 +273,59 @@ def test_acl_worker_cannot_publish_learner_keys(
 
     learner = zenoh_session(learner_cfg)
     at_learner = Inbox()
-    learner.declare_subscriber("dfd/**", at_learner)
+    for key in (K.results_all, K.obs_stats, K.status_all):
+        learner.declare_subscriber(key, at_learner)
+    forged_at_learner = Inbox()
+    for key in (K.theta, K.control, K.config, K.latest_theta):
+        learner.declare_subscriber(key, forged_at_learner)
     serve_config(learner)
-    learner.declare_queryable(f"{RUN}/latest_theta", lambda q: q.reply(q.key_expr, b"theta-0"))
+    learner.declare_queryable(K.latest_theta, lambda q: q.reply(q.key_expr, b"theta-0"))
+    theta_pub = learner.declare_publisher(K.theta, congestion_control=zenoh.CongestionControl.BLOCK)
 
     a = zenoh_session(worker_cfg())
     b = zenoh_session(worker_cfg())
     at_b = Inbox()
-    for key in (f"{RUN}/theta", f"{RUN}/control", f"{RUN}/results/**", f"{RUN}/config"):
+    for key in (K.theta, K.control, K.results_all, K.config):
         b.declare_subscriber(key, at_b)
-    a.declare_queryable(f"{RUN}/config", lambda q: q.reply(q.key_expr, b"forged-config"))
-    token = a.liveliness().declare_token(f"{RUN}/workers/a")
+    a.declare_queryable(K.config, lambda q: q.reply(q.key_expr, b"forged-config"))
+    token = a.liveliness().declare_token(K.worker("a"))
+    results_pub = a.declare_publisher(K.results_for(42))
+    obs_pub = a.declare_publisher(K.obs_stats)
+    status_pub = a.declare_publisher(K.status("a"))
 
     # allowed, both directions: results, stats and status in; θ out; queries answered
-    assert put_until(a, f"{RUN}/results/42", b"result-1", at_learner)
-    a.put(f"{RUN}/obs_stats", b"obs-1")
-    a.put(f"{RUN}/status/a", b"status-1")
-    assert put_until(learner, f"{RUN}/theta", b"theta-1", at_b)
-    assert get_payloads(b, f"{RUN}/latest_theta") == [b"theta-0"]
-    assert [str(r.ok.key_expr) for r in learner.liveliness().get(f"{RUN}/workers/**") if r.ok] == [
-        f"{RUN}/workers/a"
+    assert put_until(results_pub, None, b"result-1", at_learner)
+    assert put_until(obs_pub, None, b"obs-1", at_learner)
+    assert put_until(status_pub, None, b"status-1", at_learner)
+    assert put_until(theta_pub, None, b"theta-1", at_b)
+    assert get_payloads(b, K.latest_theta) == [b"theta-0"]
+    querier = b.declare_querier(K.latest_theta, timeout=WAIT_S)  # kept: dropping it undeclares
+    replies = [r.ok.payload.to_bytes() for r in querier.get() if r.ok is not None]
+    assert replies == [b"theta-0"]
+    assert [str(r.ok.key_expr) for r in learner.liveliness().get(K.workers) if r.ok] == [
+        K.worker("a")
     ]
 
     # denied: A impersonates the learner
-    for key in ("theta", "control", "config", "latest_theta"):
-        a.put(f"{RUN}/{key}", b"forged-" + key.encode())
-    a.delete(f"{RUN}/theta")
-    a.put(f"{RUN}/results/42", b"result-2")  # allowed, after the forged ones on the same link
+    for name in ("theta", "control", "config", "latest_theta"):
+        a.put(getattr(K, name), b"forged-" + name.encode())
+    a.delete(K.theta)
+    time.sleep(0.5)  # publishers keep sending well after their first samples
+    results_pub.put(b"result-2")  # allowed, after the forged ones on the same link
     assert at_learner.wait_for(b"result-2", WAIT_S)
-    assert put_until(learner, f"{RUN}/theta", b"theta-2", at_b)
+    assert put_until(theta_pub, None, b"theta-2", at_b)
 
-    # the only config answer anyone gets is the learner's
-    assert get_payloads(b, f"{RUN}/config") == [b"run-config"]
-    assert get_payloads(learner, f"{RUN}/config") == [b"run-config"]
+    # the only config answer anyone gets is the learner's, also when discovering runs
+    assert get_payloads(b, K.config) == [b"run-config"]
+    assert get_payloads(b, DISCOVER_CONFIG) == [b"run-config"]
+    assert get_payloads(learner, K.config) == [b"run-config"]
     token.undeclare()
 
-    seen_by_learner = at_learner.payloads()
+    # the learner's own θ puts reach its local subscriber; nothing of A's does
+    forged = forged_at_learner.items
+    assert all(p in (b"theta-1", b"theta-2") for _, p in forged), forged
     seen_by_b = at_b.payloads()
-    assert {b"result-1", b"obs-1", b"status-1", b"result-2"} <= set(seen_by_learner)
-    assert not [p for p in seen_by_learner if p.startswith(b"forged")], seen_by_learner
     assert not [p for p in seen_by_b if p.startswith(b"forged")], seen_by_b
-    # A's deletion of θ was dropped too: every sample the learner saw carries a payload
-    assert b"" not in seen_by_learner
     # B sees θ but not other workers' results, statistics or status
     assert not {b"result-1", b"result-2", b"obs-1", b"status-1"} & set(seen_by_b)
     assert {b"theta-1", b"theta-2"} <= set(seen_by_b)
