@@ -287,8 +287,14 @@ class Batcher:
             self._move(self._pending.popleft(), Verdict.OVERFLOW_DROPPED)
         return verdict
 
-    def ready(self) -> bool:
-        """Whether a batch can be taken at the last update seen."""
+    def ready(self, current_update: int | None = None) -> bool:
+        """Whether `take(current_update)` would return a batch (default: the last update seen).
+
+        Moving to a newer update first drops pending results that left the window, so a
+        backlog drained over many consecutive updates never promises a batch it cannot give.
+        """
+        if current_update is not None:
+            self._advance(current_update)
         return len(self._pending) >= self.batch_size
 
     def take(self, current_update: int) -> list[Result]:

@@ -36,6 +36,11 @@ app = typer.Typer(
 _HELP = option_help()
 
 
+@app.callback()
+def _root() -> None:
+    """dfd learner: holds θ, publishes it over Zenoh and updates it from workers' results."""
+
+
 def _opt(name: str, **kw: Any) -> Any:
     flag = "--" + name.replace("_", "-")
     return typer.Option(flag, help=_HELP[name], envvar="DFD_" + name.upper(), **kw)
@@ -94,6 +99,9 @@ def serve(
                 src = ctx.get_parameter_source(key)
                 if src in (None, click.core.ParameterSource.DEFAULT):
                     values[key] = value
+        listen_src = ctx.get_parameter_source("listen")
+        if values.get("zenoh_config") and listen_src in (None, click.core.ParameterSource.DEFAULT):
+            values["listen"] = ""  # the config file's endpoints, unless --listen is given
         opts = build_options(values)
         opts.validate()
         opts.check_env()

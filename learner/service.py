@@ -186,7 +186,7 @@ class Learner:
 
     # ------------------------------------------------------------------ the update
     def ready(self) -> bool:
-        return self.batcher.ready()
+        return self.batcher.ready(self.update)
 
     def step(self) -> dict:
         """One update from the next batch; returns the metrics fields it produced."""
@@ -329,7 +329,9 @@ class Learner:
             self.window.push(int(u), th.copy())
         self.obs_stat = RunningStat.from_moments(state.obs_count, state.obs_mean, state.obs_m2)
         batcher_counters = {
-            k.removeprefix("batcher_"): v for k, v in state.counters.items() if k.startswith("batcher_")
+            k.removeprefix("batcher_"): v
+            for k, v in state.counters.items()
+            if k.startswith("batcher_")
         }
         self.batcher.restore(state.pending, batcher_counters, state.timesteps)
         for k, v in state.counters.items():

@@ -301,8 +301,8 @@ class Engine:
                     for k in self._free:
                         self._start(k, self._slots[k])
                     self._free.clear()
-                self._step()
-                if self._done.any():
+                if self._step():
+                    np.logical_or(self._vec.terminated, self._vec.truncated, out=self._done)
                     return self._finish(np.flatnonzero(self._done).tolist())
             return []
         finally:
@@ -385,6 +385,7 @@ class Engine:
         vec = self._vec
         assert vec is not None
         out: list[Result] = []
+        elapsed = vec.elapsed
         for k in ks:
             slot = self._slots[k]
             self._free.append(k)
@@ -393,7 +394,7 @@ class Engine:
                 self.counters.nonfinite_returns += 1
                 log.warning("dropped an episode with a non-finite return (%r)", ret)
                 continue
-            out.append(Result(ret, slot.seed, int(vec.elapsed[k]), slot.update))
+            out.append(Result(ret, slot.seed, int(elapsed[k]), slot.update))
             if slot.evaluation:
                 self.counters.eval_episodes += 1
             else:
@@ -402,7 +403,8 @@ class Engine:
 
     # ------------------------------------------------------------------ the hot loop
 
-    def _step(self) -> None:
+    def _step(self) -> bool:
+        """One lockstep step of every slot; True if an episode ended."""
         vec = self._vec
         assert vec is not None
         obs = vec.obs
@@ -415,14 +417,13 @@ class Engine:
         np.subtract(obs, self._obs_mean, out=n)
         np.divide(n, self._obs_std, out=n)
         np.maximum(n, self._obs_lo, out=n)
-        np.minimum(n, self._obs_hi, out=n)
         pol = self._policy
-        np.copyto(pol.x, n, casting="same_kind")
+        np.minimum(n, self._obs_hi, out=pol.x, casting="same_kind")  # min in float64, then cast
         a = pol.act(pol.forward(), self._action_rng, self._explore)
-        vec.step(a)
+        ended = vec.step(a)
         np.add(self._ret, vec.reward, out=self._ret)
-        np.logical_or(vec.terminated, vec.truncated, out=self._done)
         self._env_steps += len(self._slots)
+        return ended
 
     def _flush_stats(self) -> None:
         if self._stat_n:

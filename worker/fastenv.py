@@ -38,10 +38,10 @@ _INERT_WRAPPERS = (TimeLimit, OrderEnforcing, PassiveEnvChecker)
 class VecEnv:
     """K copies of one env; ``step`` advances all of them with one action row each.
 
-    Buffers (overwritten in place; read them before the next call):
-    ``obs`` (K, obs_dim) current observations, ``reward`` (K,) float64, ``terminated`` and
-    ``truncated`` (K,) bool, ``elapsed`` (K,) steps since each copy's reset. A copy whose episode
-    ended must be ``reset`` before the next ``step``.
+    Buffers (overwritten in place; read them before the next call): ``obs`` (K, obs_dim) current
+    observations, ``reward`` (K,) float64, ``terminated`` and ``truncated`` (K,) bool. A copy whose
+    episode ended must be ``reset`` before the next ``step``; ``elapsed`` gives each copy's steps
+    since its reset.
     """
 
     fast: bool = False
@@ -70,25 +70,38 @@ class VecEnv:
         self.act_low = np.asarray(act_space.low)
         self.act_high = np.asarray(act_space.high)
         self.max_episode_steps = max_episode_steps
-        self._limit = max_episode_steps if max_episode_steps is not None else np.iinfo(np.int64).max
+        self._limit = max_episode_steps if max_episode_steps is not None else 2**62
         self.obs = np.zeros((K, self.obs_dim), self.obs_dtype)
         self.reward = np.zeros(K, np.float64)
         self.terminated = np.zeros(K, bool)
         self.truncated = np.zeros(K, bool)
-        self.elapsed = np.zeros(K, np.int64)
+        # the time limit without per-step array work: copy k started at step _t0[k] of the
+        # lockstep clock _t, and no copy can hit the limit before step _next_limit
+        self._t = 0
+        self._t0 = np.zeros(K, np.int64)
+        self._next_limit = self._limit
+
+    @property
+    def elapsed(self) -> np.ndarray:
+        """(K,) steps each copy has run since its reset."""
+        return self._t - self._t0
 
     def reset(self, k: int, seed: int | None = None) -> None:
         """Reset copy k (gymnasium's ``reset(seed=seed)``); its observation goes to ``obs[k]``."""
         self.obs[k] = self._reset(k, seed)
-        self.elapsed[k] = 0
         self.terminated[k] = False
         self.truncated[k] = False
+        self._t0[k] = self._t
+        self._next_limit = int(self._t0.min()) + self._limit
 
-    def step(self, actions: np.ndarray) -> None:
-        """Step every copy with its row of ``actions`` (K, act_dim)."""
-        self._step(actions)
-        self.elapsed += 1
-        np.greater_equal(self.elapsed, self._limit, out=self.truncated)
+    def step(self, actions: np.ndarray) -> bool:
+        """Step every copy with its row of ``actions`` (K, act_dim); True if an episode ended."""
+        ended = self._step(actions)
+        self._t += 1
+        if self._t >= self._next_limit:
+            np.greater_equal(self._t - self._t0, self._limit, out=self.truncated)
+            ended = True
+        return ended
 
     def close(self) -> None:
         for env in self._wrapped:
@@ -97,7 +110,8 @@ class VecEnv:
     def _reset(self, k: int, seed: int | None) -> np.ndarray:
         raise NotImplementedError
 
-    def _step(self, actions: np.ndarray) -> None:
+    def _step(self, actions: np.ndarray) -> bool:
+        """Step all copies, fill obs, reward and terminated; True if any terminated."""
         raise NotImplementedError
 
 
@@ -114,17 +128,19 @@ class _GenericVecEnv(VecEnv):
         obs, _ = self._envs[k].reset(seed=seed)
         return obs
 
-    def _step(self, actions: np.ndarray) -> None:
+    def _step(self, actions: np.ndarray) -> bool:
         for k, env in enumerate(self._envs):
             obs, reward, terminated, truncated, _ = env.step(actions[k])
             self.obs[k] = obs
             self.reward[k] = float(reward)
             self.terminated[k] = bool(terminated)
             self._env_truncated[k] = bool(truncated)
+        return bool(self.terminated.any() or self._env_truncated.any())
 
-    def step(self, actions: np.ndarray) -> None:
-        super().step(actions)
+    def step(self, actions: np.ndarray) -> bool:
+        ended = super().step(actions)
         np.logical_or(self.truncated, self._env_truncated, out=self.truncated)
+        return ended
 
 
 def _strip_inert(env: gym.Env) -> gym.Env:
@@ -158,6 +174,8 @@ class _MujocoVecEnv(VecEnv):
         self._ctrl_cost = np.zeros(K, np.float32)
         self._ctrl_sq = np.zeros((K, self.act_dim), np.float32)
         self._tmp = np.zeros(K, np.float64)
+        self._healthy = np.ones(K, bool)
+        self._term_unhealthy = False
         # the integration state mj_resetData leaves (time 0, zero controls, forces, warmstart)
         fresh = mujoco.MjData(u.model)
         mujoco.mj_resetData(u.model, fresh)
@@ -192,6 +210,16 @@ class _MujocoVecEnv(VecEnv):
             step(m, d, fs)
             get(m, d, row, spec)
 
+    def _terminate(self) -> bool:
+        """terminated = not healthy (if the env terminates when unhealthy); True if any is.
+
+        Copies are reset after their episode ends, so terminated is all False until then.
+        """
+        if not self._term_unhealthy or self._healthy.all():
+            return False
+        np.logical_not(self._healthy, out=self.terminated)
+        return True
+
     def _control_cost(self, actions: np.ndarray, weight: float) -> np.ndarray:
         # gymnasium: weight * np.sum(np.square(action)), computed in the action's dtype
         if actions.dtype != self._ctrl_sq.dtype:
@@ -216,7 +244,6 @@ class _PlanarVecEnv(_MujocoVecEnv):
         self._hr = float(u._healthy_reward)
         self._term_unhealthy = bool(u._terminate_when_unhealthy)
         self._p0 = 1 if u._exclude_current_positions_from_observation else 0
-        self._clip_qvel = True
         # health as strict bounds on columns 1.. of [qpos, qvel]: z, angle (and for Hopper every
         # state entry from index 2); a column with two ranges takes the tighter bound of each side
         # (a < x and b < x  <=>  max(a, b) < x, NaN failing both)
@@ -238,7 +265,7 @@ class _PlanarVecEnv(_MujocoVecEnv):
         self._healthy = np.zeros(K, bool)
         self._x_prev = np.zeros(K, np.float64)
 
-    def _step(self, actions: np.ndarray) -> None:
+    def _step(self, actions: np.ndarray) -> bool:
         st, nq = self._state, self._nq
         np.copyto(self._x_prev, st[:, 0])
         self._step_sims(actions)
@@ -246,28 +273,22 @@ class _PlanarVecEnv(_MujocoVecEnv):
         n_pos = nq - self._p0
         self.obs[:, :n_pos] = st[:, self._p0 : nq]
         vel = self.obs[:, n_pos:]
-        if self._clip_qvel:
-            np.maximum(st[:, nq:], -10.0, out=vel)
-            np.minimum(vel, 10.0, out=vel)
-        else:
-            vel[:] = st[:, nq:]
+        np.maximum(st[:, nq:], -10.0, out=vel)
+        np.minimum(vel, 10.0, out=vel)
         # health
         cols = st[:, self._health_cols]
         np.less(self._h_lo, cols, out=self._b1)
         np.less(cols, self._h_hi, out=self._b2)
         np.logical_and(self._b1, self._b2, out=self._b1)
         np.all(self._b1, axis=1, out=self._healthy)
-        # reward = (fw * (x_after - x_before) / dt + healthy * hr) - cw * sum(a^2)
+        # reward = (fw * ((x_after - x_before) / dt) + healthy * hr) - cw * sum(a^2)
         r = self.reward
         np.subtract(st[:, 0], self._x_prev, out=r)
         np.divide(r, self._dt, out=r)
         _scale(r, self._fw)
         _add_bonus(r, self._healthy, self._hr, self._tmp)
         np.subtract(r, self._control_cost(actions, self._cw), out=r)
-        if self._term_unhealthy:
-            np.logical_not(self._healthy, out=self.terminated)
-        else:
-            self.terminated[:] = False
+        return self._terminate()
 
 
 class _HopperVecEnv(_PlanarVecEnv):
@@ -289,17 +310,18 @@ class _HalfCheetahVecEnv(_MujocoVecEnv):
         self._p0 = 1 if u._exclude_current_positions_from_observation else 0
         self._x_prev = np.zeros(self.num_envs, np.float64)
 
-    def _step(self, actions: np.ndarray) -> None:
+    def _step(self, actions: np.ndarray) -> bool:
         st = self._state
         np.copyto(self._x_prev, st[:, 0])
         self._step_sims(actions)
         self.obs[:] = st[:, self._p0 :]
-        # reward = fw * (x_after - x_before) / dt - cw * sum(a^2)
+        # reward = fw * ((x_after - x_before) / dt) - cw * sum(a^2)
         r = self.reward
         np.subtract(st[:, 0], self._x_prev, out=r)
         np.divide(r, self._dt, out=r)
         _scale(r, self._fw)
         np.subtract(r, self._control_cost(actions, self._cw), out=r)
+        return False  # never terminates
 
 
 class _AntVecEnv(_MujocoVecEnv):
@@ -358,7 +380,7 @@ class _AntVecEnv(_MujocoVecEnv):
             xy_row[:] = xy_v
             cf_row[:] = cf_v
 
-    def _step(self, actions: np.ndarray) -> None:
+    def _step(self, actions: np.ndarray) -> bool:
         st, nq, n_pos = self._state, self._nq, self._n_pos
         np.copyto(self._xy_prev, self._xy)
         self._step_sims(actions)
@@ -392,10 +414,7 @@ class _AntVecEnv(_MujocoVecEnv):
         np.multiply(cc, self._ccw, out=cc)
         np.add(self._control_cost(actions, self._cw), cc, out=self._tmp)
         np.subtract(r, self._tmp, out=r)
-        if self._term_unhealthy:
-            np.logical_not(self._healthy, out=self.terminated)
-        else:
-            self.terminated[:] = False
+        return self._terminate()
 
 
 def _scale(r: np.ndarray, w: float) -> None:

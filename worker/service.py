@@ -29,7 +29,7 @@ from dfd.protocol.runconfig import RunConfig
 from dfd.protocol.status import WorkerStatus, encode_status
 from dfd.worker.engine import DEFAULT_ENVS_PER_PROC, Engine
 from dfd.worker.options import WorkerOptions
-from dfd.worker.transport import WorkerTransport, open_worker_transport
+from dfd.worker.transport import TransportStopError, WorkerTransport, open_worker_transport
 
 log = logging.getLogger(__name__)
 
@@ -108,103 +108,24 @@ def _build_engine(cfg: RunConfig, noise: NoiseTable, opts: WorkerOptions, seed: 
 
 def run_worker(opts: WorkerOptions, stop: threading.Event, index: int = 0) -> int:
     """One worker process's life: connect, fetch, run episodes until the run ends or `stop`."""
-    worker_id = f"{socket.gethostname()}-{os.getpid()}"
+    worker_id = f"{socket.gethostname()}-{os.getpid()}-{index}"
     seed = opts.seed + index if opts.seed is not None else int.from_bytes(os.urandom(8), "little")
     counters = WorkerCounters()
-    with open_worker_transport(
-        mode=opts.mode, connect=opts.connect, config_file=opts.zenoh_config
-    ) as t:
-        try:
+    try:
+        with open_worker_transport(
+            mode=opts.mode,
+            connect=opts.connect,
+            config_file=opts.zenoh_config,
+            stop=stop,
+            wait_s=opts.wait_s,
+        ) as t:
             keys = _wait_for_run(t, opts, stop)
-        except WorkerStopError as exc:
-            if stop.is_set():
-                return 0
-            log.error("%s", exc)
-            return 1
-        t.attach(keys, worker_id)
-        cfg: RunConfig | None = None
-        engine: Engine | None = None
-        noise: NoiseTable | None = None
-        theta_inc: int | None = None
-        theta_update = -1
-        last_obs = last_status = time.monotonic()
-        busy_mark = (0.0, time.monotonic())
-        try:
-            while not stop.is_set():
-                msg: ThetaMessage | None = t.take_theta()
-                if msg is None and engine is None:
-                    msg = t.fetch_theta(keys, timeout=1.0)
-                    if msg is None:
-                        stop.wait(0.2)
-                        continue
-                if msg is not None and msg.incarnation != theta_inc:
-                    # a new learner (first θ, a restart, or a new run under this id)
-                    new_cfg = t.fetch_config(keys, timeout=2.0)
-                    if new_cfg is None or new_cfg.incarnation != msg.incarnation:
-                        stop.wait(0.2)
-                        continue
-                    if engine is not None:
-                        counters.abandoned_incarnations += 1
-                        engine.close()
-                        log.info(
-                            "learner restarted (incarnation %d): abandoning episodes in flight",
-                            msg.incarnation,
-                        )
-                    cfg = new_cfg
-                    if noise is None or (noise.seed, noise.size) != (
-                        cfg.noise_seed,
-                        cfg.noise_size,
-                    ):
-                        noise = NoiseTable.shared(cfg.noise_seed, cfg.noise_size)
-                    engine = _build_engine(cfg, noise, opts, seed)
-                    theta_inc, theta_update = msg.incarnation, -1
-                    busy_mark = (engine.busy_s, time.monotonic())
-                    log.info(
-                        "worker %s on run %s: %s, %s, %d envs",
-                        worker_id,
-                        keys.run_id,
-                        cfg.env_id,
-                        cfg.method,
-                        engine.num_envs,
-                    )
-                if msg is not None and msg.update > theta_update:
-                    engine.set_theta(msg)
-                    theta_update = msg.update
-                assert engine is not None and cfg is not None and theta_inc is not None
-                if t.ended(theta_inc):
-                    log.info("the learner ended run %s", keys.run_id)
-                    break
-                results = engine.step_many(STEPS_PER_CALL)
-                if results:
-                    t.put_results(theta_inc, encode_results(results))
-                    counters.episodes += len(results)
-                    counters.results_sent += len(results)
-                    counters.messages_sent += 1
-                now = time.monotonic()
-                if now - last_obs >= cfg.obs_stat_every_s:
-                    delta = engine.take_obs_delta()
-                    if delta.count > 0:
-                        t.put_obs(encode_obs_delta(delta))
-                    last_obs = now
-                if now - last_status >= STATUS_EVERY_S:
-                    busy0, t0 = busy_mark
-                    busy = (engine.busy_s - busy0) / max(1e-9, now - t0)
-                    t.put_status(
-                        encode_status(
-                            WorkerStatus(
-                                busy=min(1.0, max(0.0, busy)),
-                                env_steps=engine.env_steps,
-                                rss=_peak_rss_bytes(),
-                                envs=engine.num_envs,
-                                episodes=counters.episodes,
-                            )
-                        )
-                    )
-                    busy_mark = (engine.busy_s, now)
-                    last_status = now
-        finally:
-            if engine is not None:
-                engine.close()
+            _work(t, keys, opts, stop, worker_id, seed, counters)
+    except (TransportStopError, WorkerStopError) as exc:
+        if stop.is_set():
+            return 0
+        log.error("%s", exc)
+        return 1
     log.info(
         "worker %s exits: %d episodes sent in %d messages",
         worker_id,
@@ -212,6 +133,101 @@ def run_worker(opts: WorkerOptions, stop: threading.Event, index: int = 0) -> in
         counters.messages_sent,
     )
     return 0
+
+
+def _work(
+    t: WorkerTransport,
+    keys: Keys,
+    opts: WorkerOptions,
+    stop: threading.Event,
+    worker_id: str,
+    seed: int,
+    counters: WorkerCounters,
+) -> None:
+    t.attach(keys, worker_id)
+    cfg: RunConfig | None = None
+    engine: Engine | None = None
+    noise: NoiseTable | None = None
+    theta_inc: int | None = None
+    theta_update = -1
+    last_obs = last_status = time.monotonic()
+    busy_mark = (0.0, time.monotonic())
+    try:
+        while not stop.is_set():
+            msg: ThetaMessage | None = t.take_theta()
+            if msg is None and engine is None:
+                msg = t.fetch_theta(keys, timeout=1.0)
+                if msg is None:
+                    stop.wait(0.2)
+                    continue
+            if msg is not None and msg.incarnation != theta_inc:
+                # a new learner (first θ, a restart, or a new run under this id)
+                new_cfg = t.fetch_config(keys, timeout=2.0)
+                if new_cfg is None or new_cfg.incarnation != msg.incarnation:
+                    stop.wait(0.2)
+                    continue
+                if engine is not None:
+                    counters.abandoned_incarnations += 1
+                    engine.close()
+                    log.info(
+                        "learner restarted (incarnation %d): abandoning episodes in flight",
+                        msg.incarnation,
+                    )
+                cfg = new_cfg
+                if noise is None or (noise.seed, noise.size) != (
+                    cfg.noise_seed,
+                    cfg.noise_size,
+                ):
+                    noise = NoiseTable.shared(cfg.noise_seed, cfg.noise_size)
+                engine = _build_engine(cfg, noise, opts, seed)
+                theta_inc, theta_update = msg.incarnation, -1
+                busy_mark = (engine.busy_s, time.monotonic())
+                log.info(
+                    "worker %s on run %s: %s, %s, %d envs",
+                    worker_id,
+                    keys.run_id,
+                    cfg.env_id,
+                    cfg.method,
+                    engine.num_envs,
+                )
+            if msg is not None and msg.update > theta_update:
+                engine.set_theta(msg)
+                theta_update = msg.update
+            assert engine is not None and cfg is not None and theta_inc is not None
+            if t.ended(theta_inc):
+                log.info("the learner ended run %s", keys.run_id)
+                break
+            results = engine.step_many(STEPS_PER_CALL)
+            if results:
+                t.put_results(theta_inc, encode_results(results))
+                counters.episodes += len(results)
+                counters.results_sent += len(results)
+                counters.messages_sent += 1
+            now = time.monotonic()
+            if now - last_obs >= cfg.obs_stat_every_s:
+                delta = engine.take_obs_delta()
+                if delta.count > 0:
+                    t.put_obs(encode_obs_delta(delta))
+                last_obs = now
+            if now - last_status >= STATUS_EVERY_S:
+                busy0, t0 = busy_mark
+                busy = (engine.busy_s - busy0) / max(1e-9, now - t0)
+                t.put_status(
+                    encode_status(
+                        WorkerStatus(
+                            busy=min(1.0, max(0.0, busy)),
+                            env_steps=engine.env_steps,
+                            rss=_peak_rss_bytes(),
+                            envs=engine.num_envs,
+                            episodes=counters.episodes,
+                        )
+                    )
+                )
+                busy_mark = (engine.busy_s, now)
+                last_status = now
+    finally:
+        if engine is not None:
+            engine.close()
 
 
 # ====================================================================== processes

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import logging
 import threading
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -152,12 +153,71 @@ class WorkerTransport:
                 log.debug("undeclare failed", exc_info=True)
 
 
+class TransportStopError(Exception):
+    """Stopped before a session could be opened."""
+
+
+def _open_session(
+    *,
+    mode: str,
+    connect: tuple[str, ...],
+    config_file: Path | None,
+    multicast: bool,
+    stop: threading.Event | None,
+    wait_s: float,
+) -> zenoh.Session:
+    """Open the session, retrying while the learner (or router) is unreachable.
+
+    Each attempt is bounded (a client's open otherwise blocks until the other side appears, deaf
+    to SIGINT), so a stop request or `wait_s` is honoured between attempts.
+    """
+    t0 = time.monotonic()
+    last_log = -1e9
+    while True:
+        config = build_config(
+            mode=mode,
+            connect=connect,
+            config_file=config_file,
+            multicast=multicast,
+            connect_timeout_s=2.0,
+        )
+        try:
+            return zenoh.open(config)
+        except zenoh.ZError as exc:
+            waited = time.monotonic() - t0
+            if stop is not None and stop.is_set():
+                raise TransportStopError("stopped while connecting") from None
+            if wait_s and waited > wait_s:
+                raise TransportStopError(
+                    f"could not connect to {','.join(connect)} in {wait_s:g} s: {exc}"
+                ) from None
+            if waited - last_log >= 10.0:
+                last_log = waited
+                log.warning("waiting for the learner at %s (%s) ...", ",".join(connect), exc)
+            if stop is not None:
+                stop.wait(0.5)
+            else:
+                time.sleep(0.5)
+
+
 @contextmanager
 def open_worker_transport(
-    *, mode: str, connect: tuple[str, ...], config_file: Path | None, multicast: bool = False
+    *,
+    mode: str,
+    connect: tuple[str, ...],
+    config_file: Path | None,
+    multicast: bool = False,
+    stop: threading.Event | None = None,
+    wait_s: float = 0.0,
 ) -> Iterator[WorkerTransport]:
-    config = build_config(mode=mode, connect=connect, config_file=config_file, multicast=multicast)
-    session = zenoh.open(config)
+    session = _open_session(
+        mode=mode,
+        connect=connect,
+        config_file=config_file,
+        multicast=multicast,
+        stop=stop,
+        wait_s=wait_s,
+    )
     transport = None
     try:
         transport = WorkerTransport(session)

@@ -1,13 +1,13 @@
-"""The real command lines: `dfd-learner serve --local-workers 2`, a late `dfd-worker`, bad options."""
+"""The real command lines: `dfd-learner serve --local-workers 2`, a late worker, bad options."""
 
 from __future__ import annotations
 
 import subprocess
 import sys
 import time
-import tomllib
 
 import pytest
+import tomllib
 
 from tests.integration.helpers import (
     SMALL_NOISE,
@@ -20,12 +20,28 @@ from tests.integration.helpers import (
 )
 
 METRIC_FIELDS = {
-    "update", "timesteps", "wall_s", "eval_return", "batch_return_mean", "delayed_fraction",
-    "mean_staleness", "discarded", "rejected", "workers",
+    "update",
+    "timesteps",
+    "wall_s",
+    "eval_return",
+    "batch_return_mean",
+    "delayed_fraction",
+    "mean_staleness",
+    "discarded",
+    "rejected",
+    "workers",
 }
 SUMMARY_FIELDS = {
-    "env", "method", "seed", "timesteps", "updates", "wall_s", "env_steps_per_s",
-    "final_eval_return", "discarded", "rejected",
+    "env",
+    "method",
+    "seed",
+    "timesteps",
+    "updates",
+    "wall_s",
+    "env_steps_per_s",
+    "final_eval_return",
+    "discarded",
+    "rejected",
 }
 
 
@@ -35,21 +51,49 @@ def test_serve_with_local_workers_and_a_late_worker(tmp_path):
     run_dir = tmp_path / "run"
     learner = subprocess.Popen(
         cli(
-            "dfd-learner", "serve", "--env", "InvertedPendulum-v5", "--local-workers", "2",
-            "--total-timesteps", "6e4", "--run-dir", str(run_dir), "--listen",
-            f"tcp/127.0.0.1:{port}", "--noise-size", str(SMALL_NOISE), "--batch-size", "20",
-            "--eval-every", "2", "--eval-episodes", "2", "--hidden", "16,16", "--seed", "5",
+            "dfd-learner",
+            "serve",
+            "--env",
+            "InvertedPendulum-v5",
+            "--local-workers",
+            "2",
+            "--total-timesteps",
+            "6e4",
+            "--run-dir",
+            str(run_dir),
+            "--listen",
+            f"tcp/127.0.0.1:{port}",
+            "--noise-size",
+            str(SMALL_NOISE),
+            "--batch-size",
+            "20",
+            "--eval-every",
+            "2",
+            "--eval-episodes",
+            "2",
+            "--hidden",
+            "16,16",
+            "--seed",
+            "5",
         ),
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
     )
     late = None
     try:
-        assert wait_for(lambda: (run_dir / "metrics.jsonl").exists()
-                        and len(read_metrics(run_dir)) >= 3, timeout=120), "no updates"
+        assert wait_for(
+            lambda: (run_dir / "metrics.jsonl").exists() and len(read_metrics(run_dir)) >= 3,
+            timeout=120,
+        ), "no updates"
         # a worker that joins later needs nothing but the address (run id discovered)
         late = subprocess.Popen(
             cli("dfd-worker", "--connect", f"tcp/127.0.0.1:{port}", "--envs-per-proc", "2"),
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            start_new_session=True,
         )
         out, _ = learner.communicate(timeout=240)
         assert learner.returncode == 0, out
@@ -91,8 +135,12 @@ def test_serve_with_local_workers_and_a_late_worker(tmp_path):
 def test_invalid_options_exit_2_with_one_line(tmp_path, args, message):
     t0 = time.monotonic()
     out = subprocess.run(
-        cli("dfd-learner", "serve", "--run-dir", str(tmp_path / "r"), "--local-workers", "2", *args),
-        capture_output=True, text=True, timeout=60,
+        cli(
+            "dfd-learner", "serve", "--run-dir", str(tmp_path / "r"), "--local-workers", "2", *args
+        ),
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
     assert out.returncode == 2, out.stderr
     lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
@@ -134,12 +182,33 @@ def test_options_from_toml_env_and_flags(tmp_path):
 
 
 def test_help_explains_every_option():
-    out = subprocess.run(cli("dfd-learner", "serve", "--help"), capture_output=True, text=True,
-                         timeout=60, env={"COLUMNS": "200", "PATH": "/usr/bin:/bin",
-                                          "PYTHONPATH": ":".join(sys.path)})
+    out = subprocess.run(
+        cli("dfd-learner", "serve", "--help"),
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={"COLUMNS": "200", "PATH": "/usr/bin:/bin", "PYTHONPATH": ":".join(sys.path)},
+    )
     assert out.returncode == 0
-    for flag in ("--env", "--method", "--total-timesteps", "--batch-size", "--sigma", "--lr",
-                 "--optimizer", "--max-staleness", "--policy", "--hidden", "--eval-episodes",
-                 "--eval-every", "--run-dir", "--listen", "--local-workers", "--resume",
-                 "--config", "--zenoh-config", "--seed"):
+    for flag in (
+        "--env",
+        "--method",
+        "--total-timesteps",
+        "--batch-size",
+        "--sigma",
+        "--lr",
+        "--optimizer",
+        "--max-staleness",
+        "--policy",
+        "--hidden",
+        "--eval-episodes",
+        "--eval-every",
+        "--run-dir",
+        "--listen",
+        "--local-workers",
+        "--resume",
+        "--config",
+        "--zenoh-config",
+        "--seed",
+    ):
         assert flag in out.stdout, flag

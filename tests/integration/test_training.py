@@ -5,6 +5,11 @@ policy (normc init, output layer scaled to 0.01: nearly zero force) keeps the po
 handful of steps (the test measures it: the first evaluation), so an evaluation return of several
 hundred means the policy learned to balance. DFD gets a longer budget and a high bar; FD and ES a
 shorter run that must still clearly improve on the initial policy.
+
+The policy is linear (ARS-style) with σ = 0.1: on this 4-parameter-per-action problem the paper's
+σ = 0.02 leaves reward differences buried in reset noise, and some runs stall for 10^5 steps. With
+σ = 0.1, five seeds of DFD each reached 1000 within 1.5·10^5 steps, and five seeds of FD and ES each
+reached 57–1000 (2.5× to 40× their first evaluation) within 6·10^4.
 """
 
 from __future__ import annotations
@@ -23,9 +28,9 @@ from tests.integration.helpers import (
 
 CASES = [
     # method, budget (timesteps), required final eval return
-    pytest.param("dfd", 120_000, 300.0, id="dfd"),
-    pytest.param("fd", 40_000, 40.0, id="fd"),
-    pytest.param("es", 40_000, 40.0, id="es"),
+    pytest.param("dfd", 150_000, 500.0, id="dfd"),
+    pytest.param("fd", 60_000, 40.0, id="fd"),
+    pytest.param("es", 60_000, 40.0, id="es"),
 ]
 
 
@@ -34,12 +39,21 @@ CASES = [
 def test_learner_and_two_workers_train(tmp_path, method, budget, threshold):
     port = free_port()
     opts = learner_options(
-        tmp_path, port, method=method, total_timesteps=budget, batch_size=20,
-        eval_episodes=4, eval_every=2, seed=3, policy="gaussian-mlp", hidden=(16, 16),
+        tmp_path,
+        port,
+        method=method,
+        total_timesteps=budget,
+        batch_size=20,
+        eval_episodes=4,
+        eval_every=2,
+        seed=3,
+        policy="linear",
+        sigma=0.1,
     )
     learner = LearnerThread(opts).start()
     workers = [
-        WorkerThread(worker_options(port, envs_per_proc=2, seed=10 * i), i).start() for i in range(2)
+        WorkerThread(worker_options(port, envs_per_proc=2, seed=10 * i), i).start()
+        for i in range(2)
     ]
     try:
         assert learner.join(timeout=240) == 0
