@@ -161,8 +161,8 @@ class LearnerOptions:
         need(self.obs_clip > 0, f"--obs-clip must be > 0, got {self.obs_clip}")
         need(all(h >= 1 for h in self.hidden), f"--hidden sizes must be >= 1, got {self.hidden}")
         need(
-            bool(self.listen) or bool(self.connect),
-            "give at least one --listen or --connect endpoint",
+            bool(self.listen) or bool(self.connect) or self.zenoh_config is not None,
+            "give at least one --listen or --connect endpoint (or a --zenoh-config with them)",
         )
         need(
             self.run_id == "" or bool(_RUN_ID_RE.match(self.run_id)),
