@@ -24,6 +24,7 @@ the stream is exactly a plain ``Policy.act(obs, rng)`` loop's; and each slot's f
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -42,6 +43,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "DEFAULT_ENVS_PER_PROC",
+    "MAX_PENDING_EVALS_PER_ENV",
     "STAT_BLOCK_STEPS",
     "BatchedPolicy",
     "Engine",
@@ -55,6 +57,9 @@ log = logging.getLogger(__name__)
 DEFAULT_ENVS_PER_PROC = 16
 """Environments per worker process (the CLI's ``--envs-per-proc``). Chosen by measurement with
 ``bench/worker_throughput.py``; see docs/performance.md."""
+
+MAX_PENDING_EVALS_PER_ENV = 4
+"""Evaluation episodes that may wait for a free slot, per slot (the newest quota always fits)."""
 
 STAT_BLOCK_STEPS = 64
 """Lockstep iterations of raw observations buffered before one ``RunningStat.push_batch``."""
@@ -131,7 +136,7 @@ class BatchedPolicy:
         a = self._act
         A = a.shape[1]
         if self._gaussian:
-            np.copyto(a, out[:, :A])
+            # mean = out[:, :A], var = (out[:, A:] + 1) * 0.5, a = mean + sqrt(var) * z
             v = self._var
             np.add(out[:, A:], np.float32(1.0), out=v)
             np.multiply(v, np.float32(0.5), out=v)
@@ -139,8 +144,9 @@ class BatchedPolicy:
             rng.standard_normal(dtype=np.float32, out=self._z)
             np.multiply(v, self._z, out=v)
             if explore is None:
-                np.add(a, v, out=a)
+                np.add(out[:, :A], v, out=a)
             else:
+                np.copyto(a, out[:, :A])
                 np.add(a, v, out=a, where=explore)
         else:
             np.copyto(a, out)
@@ -161,6 +167,8 @@ class EngineCounters:
     """Episodes whose return was NaN or infinite: dropped, no Result is made."""
     broken_pairs: int = 0
     """Antithetic pairs whose −ε half was not run because θ changed after the +ε half ended."""
+    evals_dropped: int = 0
+    """Queued evaluation episodes dropped unstarted because newer quotas overfilled the queue."""
 
 
 class _Slot:
@@ -230,7 +238,8 @@ class Engine:
         self._obs_lo = np.zeros((K, 1), np.float64)
         self._obs_hi = np.zeros((K, 1), np.float64)
         self._norm = np.zeros((K, n_obs), np.float64)
-        self._explore = np.zeros((K, 1), bool)  # False on evaluation slots (mean action)
+        self._explore = np.ones((K, 1), bool)  # False on evaluation slots (mean action)
+        self._evaluating = False  # some slot runs an evaluation episode
         self._ret = np.zeros(K, np.float64)
         self._done = np.zeros(K, bool)
         self._stat_buf = np.zeros((STAT_BLOCK_STEPS, K, n_obs), np.float64)
@@ -282,6 +291,18 @@ class Engine:
         self._generation += 1
         if msg.eval_quota > 0:
             self._evals.append([msg, int(msg.eval_quota)])
+            # evaluations start only as slots free up; if quotas arrive faster than that, the
+            # oldest (least useful to the learner) give way
+            limit = max(MAX_PENDING_EVALS_PER_ENV * self.num_envs, int(msg.eval_quota))
+            pending = sum(n for _, n in self._evals)
+            while pending > limit:
+                entry = self._evals[0]
+                drop = min(entry[1], pending - limit)
+                entry[1] -= drop
+                pending -= drop
+                self.counters.evals_dropped += drop
+                if entry[1] == 0:
+                    self._evals.popleft()
 
     def step_many(self, max_steps: int) -> list[Result]:
         """Advance all slots together for up to ``max_steps`` steps.
@@ -371,6 +392,7 @@ class Engine:
             np.add(params, msg.theta, out=params)
         slot.update = msg.update
         self._explore[k] = not slot.evaluation
+        self._evaluating = not self._explore.all()
         if slot.norm is not msg:
             self._obs_mean[k] = msg.obs_mean
             self._obs_std[k] = msg.obs_std
@@ -390,7 +412,7 @@ class Engine:
             slot = self._slots[k]
             self._free.append(k)
             ret = float(self._ret[k])
-            if not np.isfinite(ret):
+            if not math.isfinite(ret):
                 self.counters.nonfinite_returns += 1
                 log.warning("dropped an episode with a non-finite return (%r)", ret)
                 continue
@@ -419,7 +441,8 @@ class Engine:
         np.maximum(n, self._obs_lo, out=n)
         pol = self._policy
         np.minimum(n, self._obs_hi, out=pol.x, casting="same_kind")  # min in float64, then cast
-        a = pol.act(pol.forward(), self._action_rng, self._explore)
+        explore = self._explore if self._evaluating else None
+        a = pol.act(pol.forward(), self._action_rng, explore)
         ended = vec.step(a)
         np.add(self._ret, vec.reward, out=self._ret)
         self._env_steps += len(self._slots)

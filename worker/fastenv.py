@@ -27,7 +27,6 @@ from gymnasium.wrappers import OrderEnforcing, PassiveEnvChecker, TimeLimit
 
 __all__ = ["VecEnv", "make_vec_env"]
 
-_QPOS_QVEL = int(mujoco.mjtState.mjSTATE_QPOS) | int(mujoco.mjtState.mjSTATE_QVEL)
 _INTEGRATION = int(mujoco.mjtState.mjSTATE_INTEGRATION)
 
 # Wrappers gym.make adds that change nothing an episode returns; past them the unwrapped env is
@@ -154,7 +153,13 @@ def _strip_inert(env: gym.Env) -> gym.Env:
 
 
 class _MujocoVecEnv(VecEnv):
-    """Common part of the MuJoCo fast paths: per copy one mj_step call and one state read."""
+    """Common part of the MuJoCo fast paths.
+
+    Per copy and step: the control, one ``mj_step(nstep=frame_skip)`` call (plus, for Ant,
+    ``mj_rnePostConstraint``). Then one ``np.concatenate`` gathers every copy's qpos, qvel (and
+    the extra fields a subclass reads) into the rows of ``_gather``; everything else is computed
+    on those rows for all copies at once.
+    """
 
     fast = True
 
@@ -162,25 +167,41 @@ class _MujocoVecEnv(VecEnv):
         super().__init__(envs, max_episode_steps)
         self._envs = [env.unwrapped for env in envs]
         u = self._envs[0]
+        m = u.model
         self._frame_skip = int(u.frame_skip)
         self._dt = u.dt
-        self._nq, self._nv = int(u.model.nq), int(u.model.nv)
-        self._models = [e.model for e in self._envs]
+        self._nq, self._nv = int(m.nq), int(m.nv)
+        for e in self._envs[1:]:
+            if (e.model.nq, e.model.nv, e.model.nbody, e.model.nbuffer) != (
+                m.nq, m.nv, m.nbody, m.nbuffer
+            ):  # fmt: skip
+                raise ValueError("the env copies compiled different MuJoCo models")
+        # the copies compile the same model; stepping every copy with the first one keeps one
+        # model, not K, in the cache
+        self._model = m
         self._datas = [e.data for e in self._envs]
         self._ctrls = [d.ctrl for d in self._datas]  # views into each MjData; they never move
         K = self.num_envs
-        self._state = np.zeros((K, self._nq + self._nv), np.float64)  # [qpos, qvel] per copy
-        self._state_rows = list(self._state)
+        self._sources = [[d.qpos, d.qvel, *self._extra_fields(d)] for d in self._datas]
+        width = sum(v.size for v in self._sources[0])
+        self._gather = np.zeros((K, width), np.float64)
+        self._gather_flat = self._gather.reshape(-1)
+        self._all_sources = [v.reshape(-1) for views in self._sources for v in views]
+        self._state = self._gather[:, : self._nq + self._nv]  # [qpos, qvel] per copy
         self._ctrl_cost = np.zeros(K, np.float32)
         self._ctrl_sq = np.zeros((K, self.act_dim), np.float32)
         self._tmp = np.zeros(K, np.float64)
         self._healthy = np.ones(K, bool)
         self._term_unhealthy = False
         # the integration state mj_resetData leaves (time 0, zero controls, forces, warmstart)
-        fresh = mujoco.MjData(u.model)
-        mujoco.mj_resetData(u.model, fresh)
-        self._reset_state = np.zeros(mujoco.mj_stateSize(u.model, _INTEGRATION), np.float64)
-        mujoco.mj_getState(u.model, fresh, self._reset_state, _INTEGRATION)
+        fresh = mujoco.MjData(m)
+        mujoco.mj_resetData(m, fresh)
+        self._reset_state = np.zeros(mujoco.mj_stateSize(m, _INTEGRATION), np.float64)
+        mujoco.mj_getState(m, fresh, self._reset_state, _INTEGRATION)
+
+    def _extra_fields(self, data: mujoco.MjData) -> list[np.ndarray]:
+        """Contiguous views of ``data`` gathered after each step besides qpos and qvel."""
+        return []
 
     def _reset(self, k: int, seed: int | None) -> np.ndarray:
         # MujocoEnv.reset is: seed np_random, mj_resetData, reset_model (noise, set_state with
@@ -191,24 +212,19 @@ class _MujocoVecEnv(VecEnv):
         u = self._envs[k]
         if seed is not None:
             gym.Env.reset(u, seed=seed)
-        mujoco.mj_setState(self._models[k], self._datas[k], self._reset_state, _INTEGRATION)
+        mujoco.mj_setState(u.model, u.data, self._reset_state, _INTEGRATION)
         obs = u.reset_model()
-        self._read_state(k)
+        np.concatenate([v.reshape(-1) for v in self._sources[k]], out=self._gather[k])
         return obs
-
-    def _read_state(self, k: int) -> None:
-        mujoco.mj_getState(self._models[k], self._datas[k], self._state_rows[k], _QPOS_QVEL)
 
     def _step_sims(self, actions: np.ndarray) -> None:
         # gymnasium also calls mj_rnePostConstraint here; it only fills cacc/cfrc_int/cfrc_ext,
         # which Hopper, Walker2d and HalfCheetah never read (nor does the next mj_step)
-        step, get, fs, spec = mujoco.mj_step, mujoco.mj_getState, self._frame_skip, _QPOS_QVEL
-        for ctrl, m, d, row, a in zip(
-            self._ctrls, self._models, self._datas, self._state_rows, actions, strict=True
-        ):
+        step, m, fs = mujoco.mj_step, self._model, self._frame_skip
+        for ctrl, d, a in zip(self._ctrls, self._datas, actions, strict=True):
             ctrl[:] = a
             step(m, d, fs)
-            get(m, d, row, spec)
+        np.concatenate(self._all_sources, out=self._gather_flat)
 
     def _terminate(self) -> bool:
         """terminated = not healthy (if the env terminates when unhealthy); True if any is.
@@ -227,7 +243,7 @@ class _MujocoVecEnv(VecEnv):
             self._ctrl_cost = np.zeros(actions.shape[0], actions.dtype)
         c, sq = self._ctrl_cost, self._ctrl_sq
         np.square(actions, out=sq)
-        np.sum(sq, axis=1, out=c)
+        np.add.reduce(sq, axis=1, out=c)  # np.sum without its Python wrapper
         np.multiply(c, weight, out=c)
         return c
 
@@ -262,7 +278,6 @@ class _PlanarVecEnv(_MujocoVecEnv):
         K = self.num_envs
         self._b1 = np.zeros((K, len(lo)), bool)
         self._b2 = np.zeros((K, len(lo)), bool)
-        self._healthy = np.zeros(K, bool)
         self._x_prev = np.zeros(K, np.float64)
 
     def _step(self, actions: np.ndarray) -> bool:
@@ -280,7 +295,7 @@ class _PlanarVecEnv(_MujocoVecEnv):
         np.less(self._h_lo, cols, out=self._b1)
         np.less(cols, self._h_hi, out=self._b2)
         np.logical_and(self._b1, self._b2, out=self._b1)
-        np.all(self._b1, axis=1, out=self._healthy)
+        np.logical_and.reduce(self._b1, axis=1, out=self._healthy)  # np.all
         # reward = (fw * ((x_after - x_before) / dt) + healthy * hr) - cw * sum(a^2)
         r = self.reward
         np.subtract(st[:, 0], self._x_prev, out=r)
@@ -328,8 +343,9 @@ class _AntVecEnv(_MujocoVecEnv):
     """Ant-v5: main-body forward velocity + healthy bonus − control and contact costs."""
 
     def __init__(self, envs: list[gym.Env], max_episode_steps: int | None) -> None:
+        u = envs[0].unwrapped
+        self._body = u.data.body(u._main_body).id
         super().__init__(envs, max_episode_steps)
-        u = self._envs[0]
         K, nq, nv = self.num_envs, self._nq, self._nv
         self._fw = float(u._forward_reward_weight)
         self._cw = float(u._ctrl_cost_weight)
@@ -340,45 +356,38 @@ class _AntVecEnv(_MujocoVecEnv):
         self._cf_lo, self._cf_hi = (float(v) for v in u._contact_force_range)
         self._p0 = 2 if u._exclude_current_positions_from_observation else 0
         self._with_cfrc = bool(u._include_cfrc_ext_in_observation)
-        body = u.data.body(u._main_body).id
-        nbody = int(u.model.nbody)
-        self._xy_views = [d.xpos[body, :2] for d in self._datas]
-        self._cfrc_views = [d.cfrc_ext for d in self._datas]
-        self._xy = np.zeros((K, 2), np.float64)
+        n_cf = 6 * int(u.model.nbody)
+        # gathered rows: [qpos, qvel, xpos of the main body (x, y), cfrc_ext (nbody × 6)]
+        self._xy = self._gather[:, nq + nv : nq + nv + 2]
+        self._cfrc = self._gather[:, nq + nv + 2 :]
         self._xy_prev = np.zeros((K, 2), np.float64)
-        self._cfrc = np.zeros((K, nbody, 6), np.float64)
-        self._cf = np.zeros((K, nbody, 6), np.float64)
-        self._cf_flat = self._cf.reshape(K, nbody * 6)
-        self._cf_obs = self._cf[:, 1:].reshape(K, (nbody - 1) * 6)
+        self._cf = np.zeros((K, n_cf), np.float64)  # contact forces, clipped (bodies 0..)
         self._finite = np.zeros((K, nq + nv), bool)
-        self._healthy = np.zeros(K, bool)
         self._b = np.zeros(K, bool)
         self._contact_cost = np.zeros(K, np.float64)
         self._n_pos = nq - self._p0
 
-    def _read_state(self, k: int) -> None:
-        super()._read_state(k)
-        self._xy[k] = self._xy_views[k]
+    def _extra_fields(self, data: mujoco.MjData) -> list[np.ndarray]:
+        return [data.xpos[self._body, :2], data.cfrc_ext]
 
     def _reset(self, k: int, seed: int | None) -> np.ndarray:
         # mj_resetData zeroes cfrc_ext, which mj_forward does not compute and the reset
         # observation reads
-        self._cfrc_views[k][:] = 0.0
+        self._datas[k].cfrc_ext[:] = 0.0
         return super()._reset(k, seed)
 
     def _step_sims(self, actions: np.ndarray) -> None:
-        step, rne, get = mujoco.mj_step, mujoco.mj_rnePostConstraint, mujoco.mj_getState
-        fs, spec = self._frame_skip, _QPOS_QVEL
-        for ctrl, m, d, row, a, xy_row, xy_v, cf_row, cf_v in zip(
-            self._ctrls, self._models, self._datas, self._state_rows, actions,
-            self._xy, self._xy_views, self._cfrc, self._cfrc_views, strict=True,
-        ):  # fmt: skip
+        step, rne, m, fs = (
+            mujoco.mj_step,
+            mujoco.mj_rnePostConstraint,
+            self._model,
+            self._frame_skip,
+        )
+        for ctrl, d, a in zip(self._ctrls, self._datas, actions, strict=True):
             ctrl[:] = a
             step(m, d, fs)
             rne(m, d)
-            get(m, d, row, spec)
-            xy_row[:] = xy_v
-            cf_row[:] = cf_v
+        np.concatenate(self._all_sources, out=self._gather_flat)
 
     def _step(self, actions: np.ndarray) -> bool:
         st, nq, n_pos = self._state, self._nq, self._n_pos
@@ -393,10 +402,10 @@ class _AntVecEnv(_MujocoVecEnv):
         obs[:, :n_pos] = st[:, self._p0 : nq]
         obs[:, n_pos : n_pos + self._nv] = st[:, nq:]
         if self._with_cfrc:
-            obs[:, n_pos + self._nv :] = self._cf_obs
+            obs[:, n_pos + self._nv :] = cf[:, 6:]
         # health: all of [qpos, qvel] finite and min_z <= z <= max_z
         np.isfinite(st, out=self._finite)
-        np.all(self._finite, axis=1, out=self._healthy)
+        np.logical_and.reduce(self._finite, axis=1, out=self._healthy)  # np.all
         z = st[:, 2]
         np.less_equal(self._min_z, z, out=self._b)
         np.logical_and(self._healthy, self._b, out=self._healthy)
@@ -409,8 +418,8 @@ class _AntVecEnv(_MujocoVecEnv):
         _scale(r, self._fw)
         _add_bonus(r, self._healthy, self._hr, self._tmp)
         cc = self._contact_cost
-        np.square(cf, out=cf)  # cf is rebuilt from cfrc at the next step
-        np.sum(self._cf_flat, axis=1, out=cc)
+        np.square(cf, out=cf)  # cf is rebuilt from cfrc_ext at the next step
+        np.add.reduce(cf, axis=1, out=cc)
         np.multiply(cc, self._ccw, out=cc)
         np.add(self._control_cost(actions, self._cw), cc, out=self._tmp)
         np.subtract(r, self._tmp, out=r)

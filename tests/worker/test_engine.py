@@ -20,6 +20,7 @@ from dfd.protocol.policy import Policy, PolicySpec, actions, forward
 from dfd.protocol.records import split_seed
 from dfd.worker.engine import (
     DEFAULT_ENVS_PER_PROC,
+    MAX_PENDING_EVALS_PER_ENV,
     BatchedPolicy,
     Engine,
     reset_seed,
@@ -285,3 +286,14 @@ def test_message_arrays_must_match_the_policy(noise):
     with make_engine("Pendulum-v1", spec, noise) as eng:
         with pytest.raises(ValueError, match="obs_mean"):
             eng.set_theta(bad)
+
+
+def test_evaluation_queue_is_bounded_and_drops_the_oldest(noise):
+    spec = make_spec("Pendulum-v1")
+    with make_engine("Pendulum-v1", spec, noise, limit=5) as eng:
+        limit = MAX_PENDING_EVALS_PER_ENV * eng.num_envs
+        for u in range(limit + 3):  # quotas faster than the one slot can run them
+            eng.set_theta(make_msg(spec, update=u, quota=1, seed=u))
+        assert eng.counters.evals_dropped == 3
+        evals = [r for r in run_until(eng, limit + 2) if r.seed is None]
+    assert [r.update for r in evals] == list(range(3, limit + 3))
