@@ -11,7 +11,6 @@ import sys
 from pathlib import Path
 from typing import Annotated, Any
 
-import click
 import typer
 
 from dfd.learner.options import (
@@ -96,11 +95,9 @@ def serve(
         if config is not None:
             from_file = _read_config(config)
             for key, value in from_file.items():
-                src = ctx.get_parameter_source(key)
-                if src in (None, click.core.ParameterSource.DEFAULT):
+                if _is_default(ctx, key):
                     values[key] = value
-        listen_src = ctx.get_parameter_source("listen")
-        if values.get("zenoh_config") and listen_src in (None, click.core.ParameterSource.DEFAULT):
+        if values.get("zenoh_config") and _is_default(ctx, "listen"):
             values["listen"] = ""  # the config file's endpoints, unless --listen is given
         opts = build_options(values)
         opts.validate()
@@ -112,6 +109,12 @@ def serve(
     from dfd.learner.service import serve as run_service
 
     raise typer.Exit(run_service(opts))
+
+
+def _is_default(ctx: typer.Context, name: str) -> bool:
+    """Whether an option kept its default (neither the command line nor a DFD_* variable set it)."""
+    src = ctx.get_parameter_source(name)
+    return src is None or src.name in ("DEFAULT", "DEFAULT_MAP")
 
 
 def build_options(values: dict[str, Any]) -> LearnerOptions:

@@ -45,7 +45,7 @@ class LearnerOptions:
     """Learning rate of the optimizer."""
     optimizer: str = "adam"
     """Update rule: adam (β 0.9/0.999, ε 1e-8, gradient ascent) or sgd."""
-    max_staleness: int = 20
+    max_staleness: int = 50
     """Oldest result used, in updates behind θ_u; older results are dropped and counted."""
     policy: str = "gaussian-mlp"
     """Policy: gaussian-mlp (the paper's), mlp (deterministic) or linear (ARS-style)."""
@@ -80,7 +80,7 @@ class LearnerOptions:
     noise_seed: int = 123
     """Seed of the shared noise table's contents."""
     checkpoint_every: int = 10
-    """Write the checkpoint every this many updates (and at exit)."""
+    """Write the checkpoint every this many updates, at most every 2 s (and at exit)."""
     obs_clip: float = 5.0
     """Standardized observations are clipped to ±this."""
     progress: str = "auto"

@@ -33,7 +33,7 @@ from dfd.learner.options import LearnerOptions
 from dfd.learner.state import LearnerState, StateError, load_state, save_state
 from dfd.protocol.codec import ThetaMessage, encode_theta
 from dfd.protocol.errors import ProtocolError
-from dfd.protocol.keys import Keys, parse_results_key
+from dfd.protocol.keys import Keys, parse_results_key_worker
 from dfd.protocol.noise import NoiseTable
 from dfd.protocol.normalizer import RunningStat, decode_obs_delta
 from dfd.protocol.policy import PolicySpec
@@ -47,6 +47,8 @@ CHECKPOINT = "checkpoint.npz"
 METRICS = "metrics.jsonl"
 SUMMARY = "summary.json"
 CONFIG = "config.toml"
+CHECKPOINT_MIN_INTERVAL_S = 2.0
+"""A checkpoint (an fsync of the whole state) at most this often, however fast updates come."""
 
 
 class _RateLimitedLog:
@@ -98,6 +100,7 @@ class Learner:
         self.eval_history: list[tuple[int, int, float]] = []  # (update, timesteps at u, mean)
         self.last_estimate = None
         self.worker_busy: dict[str, float] = {}
+        self.results_by_worker: Counter[str] = Counter()
         self._rlog = _RateLimitedLog()
 
     # ------------------------------------------------------------------ construction
@@ -127,7 +130,7 @@ class Learner:
 
     def ingest_results(self, key: str, payload: bytes, now: float = 0.0) -> None:
         try:
-            incarnation = parse_results_key(key)
+            incarnation, worker = parse_results_key_worker(key)
         except ProtocolError as exc:
             self._reject("bad_key", str(exc), now)
             return
@@ -143,26 +146,34 @@ class Learner:
         except ProtocolError as exc:
             self._reject("malformed", str(exc), now)
             return
+        accepted = 0
         for r in results:
-            self.ingest_result(r, now)
+            accepted += self.ingest_result(r, now)
+        if worker is not None and accepted:
+            if worker in self.results_by_worker or len(self.results_by_worker) < 10_000:
+                self.results_by_worker[worker] += accepted
 
-    def ingest_result(self, r: Result, now: float = 0.0) -> None:
+    def ingest_result(self, r: Result, now: float = 0.0) -> int:
+        """Validate one record and hand it to the batcher; 1 if it was taken in, else 0."""
         d = self.spec.num_params
         if self.max_episode_steps is not None and r.length > self.max_episode_steps:
             self._reject("bad_length", f"length {r.length} > the env's limit", now)
-            return
+            return 0
         if r.seed is not None:
             offset, _sign = split_seed(r.seed)
             if not self.noise.valid_offset(offset, d):
                 self._reject("bad_seed", f"seed {r.seed} is outside the noise table", now)
-                return
+                return 0
         verdict = self.batcher.add(r, self.update)
         if verdict is Verdict.FUTURE_REJECTED:
             self._reject("future_update", f"update {r.update} > current {self.update}", now)
-        elif verdict is Verdict.STALE_DROPPED:
+            return 0
+        if verdict is Verdict.STALE_DROPPED:
             self.rejected["too_stale"] += 1
-        elif verdict is Verdict.EVALUATION:
+            return 0
+        if verdict is Verdict.EVALUATION:
             self.evals.add(r)
+        return 1
 
     def ingest_obs(self, payload: bytes, now: float = 0.0) -> None:
         try:
@@ -489,7 +500,7 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
     t0 = time.monotonic()
     metrics_path = run_dir / METRICS
     progress = _Progress(opts.progress, opts.total_timesteps)
-    last_ckpt_update = learner.update
+    last_ckpt_update, last_ckpt_t = learner.update, time.monotonic()
     pending_eval: tuple[int, float] | None = None
     with open(metrics_path, "a", buffering=1) as metrics:
         while not stop.event.is_set():
@@ -531,9 +542,12 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
                 pending_eval = None
                 metrics.write(json.dumps(row) + "\n")
                 progress.show(row)
-                if learner.update - last_ckpt_update >= opts.checkpoint_every:
+                if (
+                    learner.update - last_ckpt_update >= opts.checkpoint_every
+                    and time.monotonic() - last_ckpt_t >= CHECKPOINT_MIN_INTERVAL_S
+                ):
                     save_state(run_dir / CHECKPOINT, learner.to_state(wall))
-                    last_ckpt_update = learner.update
+                    last_ckpt_update, last_ckpt_t = learner.update, time.monotonic()
             if learner.budget_left <= 0:
                 stop.set("budget")
         wall = learner.wall_s_before + time.monotonic() - t0
@@ -559,6 +573,7 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
         "discarded": learner.batcher.discarded_total,
         "rejected": sum(learner.rejected.values()),
         "rejected_by_reason": dict(learner.rejected),
+        "results_by_worker": dict(learner.results_by_worker),
         "stop_reason": stop.reason,
         "completed": learner.budget_left <= 0,
     }

@@ -9,8 +9,9 @@ key                            declared by                carries
 ``dfd/<run>/theta``            learner (publisher)        θ messages (:mod:`.codec`)
 ``dfd/<run>/latest_theta``     learner (queryable)        the newest θ message, for late joiners
 ``dfd/<run>/config``           learner (queryable)        the run config (:mod:`.runconfig`)
-``dfd/<run>/results/<inc>``    workers (publishers)       result batches (:mod:`.records`) for
-                                                          learner incarnation ``<inc>``
+``dfd/<run>/results/<inc>/<w>``  workers (publishers)     result batches (:mod:`.records`) for
+                                                          learner incarnation ``<inc>`` from
+                                                          worker ``<w>``
 ``dfd/<run>/obs_stats``        workers (publishers)       observation deltas (:mod:`.normalizer`)
 ``dfd/<run>/workers/<id>``     workers (liveliness)       one token per worker process
 ``dfd/<run>/status/<id>``      workers (publishers)       worker status reports
@@ -38,6 +39,7 @@ __all__ = [
     "WORKER_ID_PATTERN",
     "Keys",
     "parse_results_key",
+    "parse_results_key_worker",
     "run_id_of_key",
     "validate_run_id",
     "validate_worker_id",
@@ -53,7 +55,7 @@ DISCOVER_CONFIG = f"{PREFIX}/*/config"
 _RUN_ID = re.compile(RUN_ID_PATTERN)
 _WORKER_ID = re.compile(WORKER_ID_PATTERN)
 _INCARNATION = re.compile(r"0|[1-9][0-9]{0,18}")  # canonical decimal, one spelling per value
-_RESULTS_KEY = re.compile(rf"{PREFIX}/({RUN_ID_PATTERN})/results/([^/]*)")
+_RESULTS_KEY = re.compile(rf"{PREFIX}/({RUN_ID_PATTERN})/results/([^/]*)(?:/([^/]*))?")
 _RUN_KEY = re.compile(rf"{PREFIX}/({RUN_ID_PATTERN})(?:/.*)?")
 
 
@@ -86,12 +88,22 @@ def _parse_incarnation(text: str, key: str) -> int:
 
 
 def parse_results_key(key: Any) -> int:
-    """The learner incarnation in ``dfd/<run>/results/<inc>`` (a str or a zenoh KeyExpr)."""
+    """The learner incarnation in ``dfd/<run>/results/<inc>[/<worker>]`` (str or KeyExpr)."""
+    return parse_results_key_worker(key)[0]
+
+
+def parse_results_key_worker(key: Any) -> tuple[int, str | None]:
+    """(incarnation, worker id or None) of ``dfd/<run>/results/<inc>[/<worker>]``."""
     key = str(key)
     m = _RESULTS_KEY.fullmatch(key)
     if m is None:
-        raise ProtocolError(f"not a results key (dfd/<run>/results/<incarnation>): {key!r}")
-    return _parse_incarnation(m.group(2), key)
+        raise ProtocolError(
+            f"not a results key (dfd/<run>/results/<incarnation>[/<worker>]): {key!r}"
+        )
+    worker = m.group(3)
+    return _parse_incarnation(m.group(2), key), (
+        None if worker is None else validate_worker_id(worker)
+    )
 
 
 def run_id_of_key(key: Any) -> str:
@@ -138,15 +150,18 @@ class Keys:
 
     @property
     def results_all(self) -> str:
-        """Every incarnation's results: what a learner subscribes to."""
-        return f"{self.results}/*"
+        """Every incarnation's results, from every worker: what a learner subscribes to."""
+        return f"{self.results}/**"
 
-    def results_for(self, incarnation: int) -> str:
-        """Where results for learner ``incarnation`` go."""
+    def results_for(self, incarnation: int, worker_id: str | None = None) -> str:
+        """Where results for learner ``incarnation`` go (``.../<inc>/<worker>`` from a worker,
+        so the learner can count each worker's contribution)."""
         if isinstance(incarnation, bool) or not isinstance(incarnation, int):
             raise ProtocolError(f"incarnation must be an int, got {type(incarnation).__name__}")
         if not 0 <= incarnation <= INT64_MAX:
             raise ProtocolError(f"incarnation must be in [0, 2**63 - 1], got {incarnation}")
+        if worker_id is not None:
+            return f"{self.results}/{incarnation}/{validate_worker_id(worker_id)}"
         return f"{self.results}/{incarnation}"
 
     def incarnation_of(self, key: Any) -> int:

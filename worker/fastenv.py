@@ -186,7 +186,8 @@ class _MujocoVecEnv(VecEnv):
         width = sum(v.size for v in self._sources[0])
         self._gather = np.zeros((K, width), np.float64)
         self._gather_flat = self._gather.reshape(-1)
-        self._all_sources = [v.reshape(-1) for views in self._sources for v in views]
+        self._slot_sources = [[v.reshape(-1) for v in views] for views in self._sources]
+        self._all_sources = [v for views in self._slot_sources for v in views]
         self._state = self._gather[:, : self._nq + self._nv]  # [qpos, qvel] per copy
         self._ctrl_cost = np.zeros(K, np.float32)
         self._ctrl_sq = np.zeros((K, self.act_dim), np.float32)
@@ -214,7 +215,7 @@ class _MujocoVecEnv(VecEnv):
             gym.Env.reset(u, seed=seed)
         mujoco.mj_setState(u.model, u.data, self._reset_state, _INTEGRATION)
         obs = u.reset_model()
-        np.concatenate([v.reshape(-1) for v in self._sources[k]], out=self._gather[k])
+        np.concatenate(self._slot_sources[k], out=self._gather[k])
         return obs
 
     def _step_sims(self, actions: np.ndarray) -> None:

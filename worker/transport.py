@@ -36,6 +36,7 @@ class WorkerTransport:
         self._decls: list = []
         self._pubs: dict[str, zenoh.Publisher] = {}
         self.keys: Keys | None = None
+        self.worker_id: str | None = None
         self.bad_theta = 0
         self.bad_control = 0
 
@@ -83,6 +84,7 @@ class WorkerTransport:
     def attach(self, keys: Keys, worker_id: str) -> None:
         """Subscribe to θ and control, announce this worker, declare its publishers."""
         self.keys = keys
+        self.worker_id = worker_id
         self._decls += [
             self.session.declare_subscriber(keys.theta, self._on_theta),
             self.session.declare_subscriber(keys.control, self._on_control),
@@ -130,7 +132,7 @@ class WorkerTransport:
     # --------------------------------------------------------------- puts
     def put_results(self, incarnation: int, payload: bytes) -> None:
         assert self.keys is not None
-        key = self.keys.results_for(incarnation)
+        key = self.keys.results_for(incarnation, self.worker_id)
         pub = self._pubs.get(key)
         if pub is None:
             pub = self.session.declare_publisher(

@@ -95,9 +95,14 @@ def effective_env(resolved: ResolvedCommand, env: dict[str, str | None]) -> dict
     return {k: v for k, v in merged.items() if v is not None and k in accepted}
 
 
+# the command each console script runs in a container (dfd-learner is a group: `serve`)
+RUNS = {"dfd-learner": ["dfd-learner", "serve"], "dfd-worker": ["dfd-worker"]}
+
+
 def test_console_scripts_are_typer_apps() -> None:
+    assert set(console_scripts()) == set(RUNS)
     for script in console_scripts():
-        resolve_argv([script])
+        resolve_argv(RUNS[script])
 
 
 def test_image_command_is_a_console_script() -> None:
@@ -116,7 +121,7 @@ def test_container_options_are_cli_options(source: str) -> None:
 
 
 def test_image_environment_is_understood_by_a_cli() -> None:
-    resolved = [resolve_argv([s]) for s in console_scripts()]
+    resolved = [resolve_argv(RUNS[s]) for s in console_scripts()]
     for name, value in image_env().items():
         takers = [r for r in resolved if name in envvars(r)]
         assert takers, f"Dockerfile ENV {name}: no CLI has this option"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
 import time
@@ -58,7 +59,7 @@ def test_serve_with_local_workers_and_a_late_worker(tmp_path):
             "--local-workers",
             "2",
             "--total-timesteps",
-            "6e4",
+            "5e7",
             "--run-dir",
             str(run_dir),
             "--listen",
@@ -76,9 +77,8 @@ def test_serve_with_local_workers_and_a_late_worker(tmp_path):
             "--seed",
             "5",
         ),
-        stdout=subprocess.PIPE,
+        stdout=(tmp_path / "learner.log").open("w"),
         stderr=subprocess.STDOUT,
-        text=True,
         start_new_session=True,
     )
     late = None
@@ -90,15 +90,24 @@ def test_serve_with_local_workers_and_a_late_worker(tmp_path):
         # a worker that joins later needs nothing but the address (run id discovered)
         late = subprocess.Popen(
             cli("dfd-worker", "--connect", f"tcp/127.0.0.1:{port}", "--envs-per-proc", "2"),
-            stdout=subprocess.PIPE,
+            stdout=(tmp_path / "late.log").open("w"),
             stderr=subprocess.STDOUT,
-            text=True,
             start_new_session=True,
         )
-        out, _ = learner.communicate(timeout=240)
-        assert learner.returncode == 0, out
-        late_out, _ = late.communicate(timeout=60)  # exits on the learner's end-of-run message
-        assert late.returncode == 0, late_out
+
+        # once the learner has seen the third worker for a few updates, stop it like a user would
+        def joined() -> bool:
+            rows = [m for m in read_metrics(run_dir) if "workers" in m]
+            return sum(1 for m in rows if m["workers"] == 3) >= 5
+
+        if not wait_for(joined, timeout=120):
+            terminate(late)
+            raise AssertionError(f"the late worker never showed up: {_log(tmp_path, 'late')}")
+        learner.send_signal(signal.SIGINT)
+        assert learner.wait(timeout=60) == 0, _log(tmp_path, "learner")
+        # the late worker exits on the learner's end-of-run message
+        assert late.wait(timeout=60) == 0, _log(tmp_path, "late")
+        late_out = _log(tmp_path, "late")
     finally:
         for p in (learner, late):
             if p is not None and p.poll() is None:
@@ -109,7 +118,8 @@ def test_serve_with_local_workers_and_a_late_worker(tmp_path):
     summary = read_summary(run_dir)
     assert SUMMARY_FIELDS <= set(summary)
     assert summary["env"] == "InvertedPendulum-v5" and summary["method"] == "dfd"
-    assert summary["timesteps"] >= 60_000 and summary["updates"] == rows[-1]["update"]
+    assert summary["stop_reason"] == "SIGINT" and summary["completed"] is False
+    assert summary["updates"] == rows[-1]["update"]
     assert max(m["workers"] for m in rows) == 3, "the late worker never joined"
     # its records were used: it reports episodes sent, and the learner counted them
     sent = [line for line in late_out.splitlines() if "episodes sent" in line]
@@ -119,6 +129,10 @@ def test_serve_with_local_workers_and_a_late_worker(tmp_path):
     config = tomllib.loads((run_dir / "config.toml").read_text())
     assert config["env"] == "InvertedPendulum-v5" and config["local-workers"] == 2
     assert (run_dir / "checkpoint.npz").exists()
+
+
+def _log(tmp_path, name: str) -> str:
+    return (tmp_path / f"{name}.log").read_text()
 
 
 @pytest.mark.parametrize(

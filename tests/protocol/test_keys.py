@@ -14,6 +14,7 @@ from dfd.protocol.keys import (
     DISCOVER_CONFIG,
     Keys,
     parse_results_key,
+    parse_results_key_worker,
     run_id_of_key,
     validate_run_id,
     validate_worker_id,
@@ -37,7 +38,10 @@ def test_every_key_is_named_as_documented() -> None:
     assert k.latest_theta == "dfd/hopper-124/latest_theta"
     assert k.config == "dfd/hopper-124/config"
     assert k.results == "dfd/hopper-124/results"
-    assert k.results_all == "dfd/hopper-124/results/*"
+    assert k.results_all == "dfd/hopper-124/results/**"
+    assert k.results_for(42, "host-1-0") == "dfd/hopper-124/results/42/host-1-0"
+    assert parse_results_key_worker(k.results_for(42, "host-1-0")) == (42, "host-1-0")
+    assert parse_results_key_worker(k.results_for(42)) == (42, None)
     assert k.results_for(42) == "dfd/hopper-124/results/42"
     assert k.obs_stats == "dfd/hopper-124/obs_stats"
     assert k.workers == "dfd/hopper-124/workers/*"
@@ -91,7 +95,8 @@ def test_results_key_round_trip(run_id: str, incarnation: int) -> None:
         "dfd/run/results/-7",
         "dfd/run/results/",
         "dfd/run/results/*",
-        "dfd/run/results/7/8",
+        "dfd/run/results/7/8/9",
+        "dfd/run/results/7/bad worker",
         "dfd/run/results/7.0",
         "dfd/run/results/0x10",
         f"dfd/run/results/{2**63}",
