@@ -8,15 +8,17 @@ oldest beyond `max_pending` become OVERFLOW_DROPPED). Counters record every fate
 drop. Timesteps of every result except evaluations and rejected futures count in the budget: they
 were spent on the environment whether or not the gradient used them (the paper's FD accounting).
 
-Default window, DEFAULT_MAX_STALENESS = 20. A result arrives about one episode after its θ was
+Default window, DEFAULT_MAX_STALENESS = 50. A result arrives about one episode after its θ was
 broadcast, and in one mean episode duration a cluster running E episodes at once completes about
 E/N updates, so an episode c times the mean length comes back stale by about c·E/N updates, plus
-whatever θ propagation and the learner's own update time add: well under one update for 4
-concurrent episodes at N = 40, about 16 for a 10× slow episode among 64 at N = 40. The paper's
-Fig. 2 studies delays of up to 8 updates; 20 covers that with margin, while older results are
-perturbations of a θ so far from θ_u that ν dominates λ and says little about ∇R(θ_u). The
-authors' own code kept 100 past θ (its CLI used 10). Memory is (max_staleness + 1)·d·4 bytes:
-0.5 MB at d = 6k, 84 MB at d = 10⁶.
+whatever θ propagation and the learner's own update time add. E counts every env in flight:
+workers step several envs in lockstep per process, so 2 processes × 16 envs is E = 32 even on two
+cores. On InvertedPendulum-v5 with E = 32 and N = 20, a good 1000-step episode among 15-step
+failures came back ~25 updates late, and a window of 20 dropped exactly the best results. 50 keeps
+those while older results are perturbations of a θ so far from θ_u that ν dominates λ and says
+little about ∇R(θ_u). The paper's Fig. 2 studies delays of up to 8 updates; the authors' own code
+kept 100 past θ (its CLI used 10). Memory is (max_staleness + 1)·d·4 bytes: 1 MB at d = 5.3k,
+204 MB at d = 10⁶ (lower --max-staleness for very large policies).
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ import numpy as np
 from dfd.learner.estimators import METHODS
 from dfd.protocol.records import Result
 
-DEFAULT_MAX_STALENESS = 20
+DEFAULT_MAX_STALENESS = 50
 DEFAULT_PENDING_FACTOR = 64
 """max_pending defaults to this many batches."""
 DEFAULT_EVAL_UPDATES = 64

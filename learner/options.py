@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from dfd.learner.batcher import DEFAULT_MAX_STALENESS
+
 METHODS = ("dfd", "fd", "es")
 OPTIMIZERS = ("adam", "sgd")
 POLICIES = ("gaussian-mlp", "mlp", "linear")
@@ -45,7 +47,7 @@ class LearnerOptions:
     """Learning rate of the optimizer."""
     optimizer: str = "adam"
     """Update rule: adam (β 0.9/0.999, ε 1e-8, gradient ascent) or sgd."""
-    max_staleness: int = 50
+    max_staleness: int = DEFAULT_MAX_STALENESS
     """Oldest result used, in updates behind θ_u; older results are dropped and counted."""
     policy: str = "gaussian-mlp"
     """Policy: gaussian-mlp (the paper's), mlp (deterministic) or linear (ARS-style)."""

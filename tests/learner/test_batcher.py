@@ -294,7 +294,11 @@ def test_accounting_invariants(method, batch_size, max_staleness, events) -> Non
 
 
 def test_default_window_is_documented() -> None:
-    assert DEFAULT_MAX_STALENESS == 20
+    import dfd.learner.batcher as batcher
+    from dfd.learner.options import LearnerOptions
+
+    assert f"DEFAULT_MAX_STALENESS = {DEFAULT_MAX_STALENESS}." in (batcher.__doc__ or "")
+    assert LearnerOptions().max_staleness == DEFAULT_MAX_STALENESS
     assert ThetaWindow().max_staleness == Batcher(1).max_staleness == DEFAULT_MAX_STALENESS
 
 
@@ -325,3 +329,16 @@ def test_eval_tracker_is_bounded() -> None:
     assert t.add(res(0, seed=None)) == 0
     with pytest.raises(ValueError, match="evaluation"):
         t.add(res(1, seed=4))
+
+
+def test_ready_accounts_for_results_leaving_the_window():
+    """A backlog drained over consecutive updates: ready(u) must not promise stale results."""
+    b = Batcher(batch_size=2, max_staleness=1, method="dfd")
+    for i in range(6):
+        b.add(Result(float(i), i, 10, 0), current_update=0)
+    assert b.ready(0)
+    assert len(b.take(0)) == 2
+    assert b.ready(1) and len(b.take(1)) == 2
+    # at update 2 the remaining results (from update 0) are two updates old: out of the window
+    assert not b.ready(2)
+    assert b.counts[Verdict.STALE_DROPPED] == 2
