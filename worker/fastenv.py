@@ -6,14 +6,16 @@ HalfCheetah-v5 and Ant-v5 the step below calls ``mujoco.mj_step(model, data, nst
 on each copy and computes the observation, reward and termination for all K copies at once with
 numpy, writing into preallocated buffers; the formulas, their operation order and their dtypes are
 those of gymnasium's own ``step`` for those classes, so observations and rewards are bit for bit the
-ones ``gym.make(env_id).step`` returns. Resets go through gymnasium's own ``reset`` (same reset
-noise, same seeding), and the time limit is gymnasium's ``TimeLimit``: ``truncated`` once
-``max_episode_steps`` steps have run. Any other environment with Box spaces is stepped through its
-unwrapped gymnasium env (the generic path), with the same time limit.
+ones ``gym.make(env_id).step`` returns. Resets do what gymnasium's ``reset`` does (the same seeding,
+the same reset noise drawn from the env's own ``np_random``, the same initial observation), and the
+time limit is gymnasium's ``TimeLimit``: ``truncated`` once ``max_episode_steps`` steps have run.
+Any other environment with Box spaces is stepped through its unwrapped gymnasium env (the generic
+path), with the same time limit. tests/worker/test_fastenv.py holds both paths to the plain
+``gym.make`` loop, bit for bit, across terminations, truncations and resets.
 
 A fast path is taken only for exactly those classes with rendering off; the env's own attributes
-(weights, health ranges, frame skip, model file) are read, so ``env_kwargs`` that tune them are
-honoured.
+(weights, health ranges, noise scale, frame skip, model file) are read, so ``env_kwargs`` that tune
+them are honoured.
 """
 
 from __future__ import annotations
@@ -194,6 +196,9 @@ class _MujocoVecEnv(VecEnv):
         self._tmp = np.zeros(K, np.float64)
         self._healthy = np.ones(K, bool)
         self._term_unhealthy = False
+        self._init_qpos = u.init_qpos.copy()
+        self._init_qvel = u.init_qvel.copy()
+        self._noise_scale = float(u._reset_noise_scale)
         # the integration state mj_resetData leaves (time 0, zero controls, forces, warmstart)
         fresh = mujoco.MjData(m)
         mujoco.mj_resetData(m, fresh)
@@ -205,18 +210,32 @@ class _MujocoVecEnv(VecEnv):
         return []
 
     def _reset(self, k: int, seed: int | None) -> np.ndarray:
-        # MujocoEnv.reset is: seed np_random, mj_resetData, reset_model (noise, set_state with
-        # mj_forward, _get_obs). mj_resetData clears all of mjData (half a megabyte, slow once
-        # the cache is cold); restoring the integration state it leaves is equivalent, since
-        # mj_forward and mj_step read nothing else. _get_obs reads no other field either, except
-        # Ant's cfrc_ext (see _AntVecEnv).
-        u = self._envs[k]
+        # MujocoEnv.reset, step by step: seed np_random; mj_resetData; reset_model: qpos and
+        # qvel noise (drawn in that order from np_random), set_state (qpos, qvel, mj_forward),
+        # _get_obs. mj_resetData clears all of mjData (half a megabyte, slow once the cache is
+        # cold); restoring the integration state it leaves is equivalent, as mj_forward and
+        # mj_step read nothing else. The observation is computed here from the gathered state,
+        # as _get_obs computes it (Ant: cfrc_ext too, which mj_resetData zeroes and mj_forward
+        # does not compute).
+        u, d = self._envs[k], self._datas[k]
         if seed is not None:
             gym.Env.reset(u, seed=seed)
-        mujoco.mj_setState(u.model, u.data, self._reset_state, _INTEGRATION)
-        obs = u.reset_model()
+        mujoco.mj_setState(self._model, d, self._reset_state, _INTEGRATION)
+        rng, scale = u.np_random, self._noise_scale
+        d.qpos[:] = self._init_qpos + rng.uniform(low=-scale, high=scale, size=self._nq)
+        d.qvel[:] = self._init_qvel + self._qvel_noise(rng, scale)
+        mujoco.mj_forward(self._model, d)
         np.concatenate(self._slot_sources[k], out=self._gather[k])
-        return obs
+        self._write_obs(slice(k, k + 1))
+        return self.obs[k]
+
+    def _qvel_noise(self, rng: np.random.Generator, scale: float) -> np.ndarray:
+        """reset_model's qvel noise: uniform in ±scale (HalfCheetah and Ant: scale · N(0, 1))."""
+        return rng.uniform(low=-scale, high=scale, size=self._nv)
+
+    def _write_obs(self, rows: slice) -> None:
+        """The observation of copies ``rows`` from their gathered state, into ``obs``."""
+        raise NotImplementedError
 
     def _step_sims(self, actions: np.ndarray) -> None:
         # gymnasium also calls mj_rnePostConstraint here; it only fills cacc/cfrc_int/cfrc_ext,
@@ -282,15 +301,10 @@ class _PlanarVecEnv(_MujocoVecEnv):
         self._x_prev = np.zeros(K, np.float64)
 
     def _step(self, actions: np.ndarray) -> bool:
-        st, nq = self._state, self._nq
+        st = self._state
         np.copyto(self._x_prev, st[:, 0])
         self._step_sims(actions)
-        # observation: qpos[p0:], clip(qvel, -10, 10)
-        n_pos = nq - self._p0
-        self.obs[:, :n_pos] = st[:, self._p0 : nq]
-        vel = self.obs[:, n_pos:]
-        np.maximum(st[:, nq:], -10.0, out=vel)
-        np.minimum(vel, 10.0, out=vel)
+        self._write_obs(slice(None))
         # health
         cols = st[:, self._health_cols]
         np.less(self._h_lo, cols, out=self._b1)
@@ -305,6 +319,15 @@ class _PlanarVecEnv(_MujocoVecEnv):
         _add_bonus(r, self._healthy, self._hr, self._tmp)
         np.subtract(r, self._control_cost(actions, self._cw), out=r)
         return self._terminate()
+
+    def _write_obs(self, rows: slice) -> None:
+        # qpos[p0:], clip(qvel, -10, 10)
+        st, nq = self._state[rows], self._nq
+        n_pos = nq - self._p0
+        self.obs[rows, :n_pos] = st[:, self._p0 : nq]
+        vel = self.obs[rows, n_pos:]
+        np.maximum(st[:, nq:], -10.0, out=vel)
+        np.minimum(vel, 10.0, out=vel)
 
 
 class _HopperVecEnv(_PlanarVecEnv):
@@ -330,7 +353,7 @@ class _HalfCheetahVecEnv(_MujocoVecEnv):
         st = self._state
         np.copyto(self._x_prev, st[:, 0])
         self._step_sims(actions)
-        self.obs[:] = st[:, self._p0 :]
+        self._write_obs(slice(None))
         # reward = fw * ((x_after - x_before) / dt) - cw * sum(a^2)
         r = self.reward
         np.subtract(st[:, 0], self._x_prev, out=r)
@@ -338,6 +361,12 @@ class _HalfCheetahVecEnv(_MujocoVecEnv):
         _scale(r, self._fw)
         np.subtract(r, self._control_cost(actions, self._cw), out=r)
         return False  # never terminates
+
+    def _write_obs(self, rows: slice) -> None:
+        self.obs[rows] = self._state[rows, self._p0 :]  # qpos[p0:], qvel
+
+    def _qvel_noise(self, rng: np.random.Generator, scale: float) -> np.ndarray:
+        return scale * rng.standard_normal(self._nv)
 
 
 class _AntVecEnv(_MujocoVecEnv):
@@ -377,6 +406,20 @@ class _AntVecEnv(_MujocoVecEnv):
         self._datas[k].cfrc_ext[:] = 0.0
         return super()._reset(k, seed)
 
+    def _qvel_noise(self, rng: np.random.Generator, scale: float) -> np.ndarray:
+        return scale * rng.standard_normal(self._nv)
+
+    def _write_obs(self, rows: slice) -> None:
+        # qpos[p0:], qvel, clip(cfrc_ext[1:]) (the contact forces of bodies 1..)
+        st, nq, n_pos, nv = self._state[rows], self._nq, self._n_pos, self._nv
+        obs = self.obs[rows]
+        obs[:, :n_pos] = st[:, self._p0 : nq]
+        obs[:, n_pos : n_pos + nv] = st[:, nq:]
+        if self._with_cfrc:
+            cf = obs[:, n_pos + nv :]
+            np.maximum(self._cfrc[rows, 6:], self._cf_lo, out=cf)
+            np.minimum(cf, self._cf_hi, out=cf)
+
     def _step_sims(self, actions: np.ndarray) -> None:
         step, rne, m, fs = (
             mujoco.mj_step,
@@ -403,7 +446,7 @@ class _AntVecEnv(_MujocoVecEnv):
         obs[:, :n_pos] = st[:, self._p0 : nq]
         obs[:, n_pos : n_pos + self._nv] = st[:, nq:]
         if self._with_cfrc:
-            obs[:, n_pos + self._nv :] = cf[:, 6:]
+            obs[:, n_pos + self._nv :] = cf[:, 6:]  # = _write_obs, with cf already clipped
         # health: all of [qpos, qvel] finite and min_z <= z <= max_z
         np.isfinite(st, out=self._finite)
         np.logical_and.reduce(self._finite, axis=1, out=self._healthy)  # np.all
