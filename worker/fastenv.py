@@ -30,6 +30,7 @@ from gymnasium.wrappers import OrderEnforcing, PassiveEnvChecker, TimeLimit
 __all__ = ["VecEnv", "make_vec_env"]
 
 _INTEGRATION = int(mujoco.mjtState.mjSTATE_INTEGRATION)
+_ALL = np.logical_and.reduce  # ndarray.all without its Python-level wrapper
 
 # Wrappers gym.make adds that change nothing an episode returns; past them the unwrapped env is
 # stepped directly (the time limit is applied here).
@@ -251,7 +252,7 @@ class _MujocoVecEnv(VecEnv):
 
         Copies are reset after their episode ends, so terminated is all False until then.
         """
-        if not self._term_unhealthy or self._healthy.all():
+        if not self._term_unhealthy or _ALL(self._healthy):
             return False
         np.logical_not(self._healthy, out=self.terminated)
         return True
