@@ -79,6 +79,9 @@ services:
   worker:
     <<: *dfd-service
     command: ["dfd-worker"]
+    # A learner that stops (even for `docker compose restart learner`) tells its workers the run
+    # is over and they exit 0; restarting them anyway lets them wait for the resumed learner.
+    restart: unless-stopped
     environment:
       <<: *run-env
       DFD_PROCS:
