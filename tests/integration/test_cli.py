@@ -98,11 +98,16 @@ def test_serve_with_local_workers_and_a_late_worker(tmp_path):
         # once the learner has seen the third worker for a few updates, stop it like a user would
         def joined() -> bool:
             rows = [m for m in read_metrics(run_dir) if "workers" in m]
-            return sum(1 for m in rows if m["workers"] == 3) >= 5
+            return sum(1 for m in rows if m["workers"] == 3) >= 5 and " on run " in _log(
+                tmp_path, "late"
+            )
 
         if not wait_for(joined, timeout=120):
             terminate(late)
             raise AssertionError(f"the late worker never showed up: {_log(tmp_path, 'late')}")
+        # its engine runs: give it a few more updates' worth of episodes
+        n = len(read_metrics(run_dir))
+        assert wait_for(lambda: len(read_metrics(run_dir)) >= n + 30, timeout=60)
         learner.send_signal(signal.SIGINT)
         assert learner.wait(timeout=60) == 0, _log(tmp_path, "learner")
         # the late worker exits on the learner's end-of-run message
