@@ -183,7 +183,11 @@ class _MujocoVecEnv(VecEnv):
         # model, not K, in the cache
         self._model = m
         self._datas = [e.data for e in self._envs]
-        self._ctrls = [d.ctrl for d in self._datas]  # views into each MjData; they never move
+        # controls go in through memoryviews of each MjData's ctrl (its memory never moves): a
+        # buffer copy from a float64 row costs a quarter of a numpy item assignment
+        self._act64 = np.zeros((len(envs), int(m.nu)), np.float64)
+        self._act64_rows = [memoryview(row) for row in self._act64]
+        self._ctrls = [memoryview(d.ctrl) for d in self._datas]
         K = self.num_envs
         self._sources = [[d.qpos, d.qvel, *self._extra_fields(d)] for d in self._datas]
         width = sum(v.size for v in self._sources[0])
@@ -242,7 +246,8 @@ class _MujocoVecEnv(VecEnv):
         # gymnasium also calls mj_rnePostConstraint here; it only fills cacc/cfrc_int/cfrc_ext,
         # which Hopper, Walker2d and HalfCheetah never read (nor does the next mj_step)
         step, m, fs = mujoco.mj_step, self._model, self._frame_skip
-        for ctrl, d, a in zip(self._ctrls, self._datas, actions, strict=True):
+        np.copyto(self._act64, actions)  # data.ctrl[:] = action converts to float64 the same way
+        for ctrl, a, d in zip(self._ctrls, self._act64_rows, self._datas, strict=True):
             ctrl[:] = a
             step(m, d, fs)
         np.concatenate(self._all_sources, out=self._gather_flat)
@@ -428,7 +433,8 @@ class _AntVecEnv(_MujocoVecEnv):
             self._model,
             self._frame_skip,
         )
-        for ctrl, d, a in zip(self._ctrls, self._datas, actions, strict=True):
+        np.copyto(self._act64, actions)
+        for ctrl, a, d in zip(self._ctrls, self._act64_rows, self._datas, strict=True):
             ctrl[:] = a
             step(m, d, fs)
             rne(m, d)
