@@ -49,6 +49,11 @@ SUMMARY = "summary.json"
 CONFIG = "config.toml"
 CHECKPOINT_MIN_INTERVAL_S = 2.0
 """A checkpoint (an fsync of the whole state) at most this often, however fast updates come."""
+THETA_REPEAT_S = 2.0
+"""With no update for this long, θ_u is broadcast again. A worker that was not connected when θ_u
+went out (it reconnected to a restarted learner, or its link was down) would otherwise keep
+working for a θ no learner uses, and a learner waiting for results of θ_u would wait forever.
+θ traffic stays at most what one update per THETA_REPEAT_S would cost."""
 
 
 class _RateLimitedLog:
@@ -422,7 +427,12 @@ def serve(opts: LearnerOptions, *, stop: threading.Event | None = None) -> int:
             return 2
         opts = _with_run_id(opts, state.run_id)
         learner = Learner.restore(opts, state, obs_dim, act_dim, max_steps)
-        log.info("resumed %s at update %d, %d timesteps", ckpt, learner.update, learner.timesteps)
+        log.info(
+            "resumed %s at update %d, %d timesteps",
+            ckpt,
+            learner.update,
+            learner.batcher.budget_timesteps,
+        )
     else:
         if ckpt.exists():
             log.error(
@@ -501,6 +511,7 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
     metrics_path = run_dir / METRICS
     progress = _Progress(opts.progress, opts.total_timesteps)
     last_ckpt_update, last_ckpt_t = learner.update, time.monotonic()
+    last_theta_t = time.monotonic()
     pending_eval: tuple[int, float] | None = None
     with open(metrics_path, "a", buffering=1) as metrics:
         while not stop.event.is_set():
@@ -522,6 +533,7 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
                 fields = learner.step()
                 workers = transport.worker_count
                 transport.publish_theta(encode_theta(learner.theta_message(workers)))
+                last_theta_t = time.monotonic()
                 wall = learner.wall_s_before + time.monotonic() - t0
                 row = {
                     "update": learner.update,
@@ -550,6 +562,9 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
                     last_ckpt_update, last_ckpt_t = learner.update, time.monotonic()
             if learner.budget_left <= 0:
                 stop.set("budget")
+            elif time.monotonic() - last_theta_t >= THETA_REPEAT_S:
+                transport.publish_theta(encode_theta(learner.theta_message(transport.worker_count)))
+                last_theta_t = time.monotonic()
         wall = learner.wall_s_before + time.monotonic() - t0
         progress.close()
         for u, mean, _n in learner.completed_evals():
