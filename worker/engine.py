@@ -81,12 +81,14 @@ def reset_seed(seed: int, slot: int) -> int:
 
 
 class BatchedPolicy:
-    """K policies of one spec, row k of :attr:`params` (K, d) float32 being policy k's θ.
+    """K policies of one spec; :meth:`set` loads policy k's θ.
 
     :meth:`forward` and :meth:`act` equal :func:`dfd.protocol.policy.forward` and
     :func:`dfd.protocol.policy.actions` applied row by row, bit for bit; the Gaussian noise of
     :meth:`act` is one ``rng.standard_normal((K, A), dtype=float32)`` draw, i.e. the rows' draws in
-    row order. Results are written to internal buffers, valid until the next call.
+    row order. Each layer's weights and biases are stacked in their own contiguous (K, in, out)
+    and (K, 1, out) arrays, so every numpy call in the pass runs on contiguous operands. Results
+    are written to internal buffers, valid until the next call.
     """
 
     def __init__(
@@ -94,23 +96,35 @@ class BatchedPolicy:
     ) -> None:
         self.spec = spec
         K, A = num, spec.act_dim
-        self.params = np.zeros((K, spec.num_params), np.float32)
+        # (slice of θ, stacked array) for every W and b, and per layer (W, b or None, output)
+        self._parts: list[tuple[slice, np.ndarray]] = []
         self._layers: list[tuple[np.ndarray, np.ndarray | None, np.ndarray]] = []
         for (w, b), (fan_in, fan_out) in zip(spec.param_slices(), spec.layer_shapes(), strict=True):
-            W = self.params[:, w].reshape(K, fan_in, fan_out)  # views; each row is contiguous
-            B = None if b is None else self.params[:, b].reshape(K, 1, fan_out)
+            W = np.zeros((K, fan_in, fan_out), np.float32)
+            self._parts.append((w, W.reshape(K, -1)))
+            B = None
+            if b is not None:
+                B = np.zeros((K, 1, fan_out), np.float32)
+                self._parts.append((b, B.reshape(K, -1)))
             self._layers.append((W, B, np.zeros((K, 1, fan_out), np.float32)))
         self._x = np.zeros((K, 1, spec.obs_dim), np.float32)
         self.x = self._x.reshape(K, spec.obs_dim)
         """The (K, obs_dim) float32 input buffer :meth:`forward` reads when given None."""
         self._out = self._layers[-1][2].reshape(K, spec.out_dim)
+        self._mean = self._out[:, :A]  # gaussian-mlp: means, then variances mapped to [0, 1]
+        self._var_in = self._out[:, A:]
         self._tanh = spec.kind != "linear"
         self._gaussian = spec.kind == "gaussian-mlp"
         self._act = np.zeros((K, A), np.float32)
         self._var = np.zeros((K, A), np.float32)
         self._z = np.zeros((K, A), np.float32)
-        self._low = np.broadcast_to(np.asarray(act_low, np.float32), (A,)).copy()
-        self._high = np.broadcast_to(np.asarray(act_high, np.float32), (A,)).copy()
+        self._low = _bound(act_low, A)
+        self._high = _bound(act_high, A)
+
+    def set(self, k: int, theta_d: np.ndarray) -> None:
+        """Policy k's parameters: θ in the flat layout of :class:`PolicySpec` (float32, (d,))."""
+        for sl, arr in self._parts:
+            arr[k] = theta_d[sl]
 
     def forward(self, obs_norm: np.ndarray | None = None) -> np.ndarray:
         """Outputs (K, out_dim) for normalized observations (K, obs_dim), or for :attr:`x`."""
@@ -126,33 +140,36 @@ class BatchedPolicy:
             x = h
         return self._out
 
-    def act(
-        self, out: np.ndarray, rng: np.random.Generator, explore: np.ndarray | None = None
-    ) -> np.ndarray:
-        """Actions (K, A) from outputs ``out``; ``explore`` (K, 1) bool False = mean action.
+    def act(self, rng: np.random.Generator, explore: np.ndarray | None = None) -> np.ndarray:
+        """Actions (K, A) from the last :meth:`forward`; ``explore`` (K, 1) False = mean action.
 
         Deterministic kinds ignore ``rng``; "gaussian-mlp" draws z for every row either way.
         """
         a = self._act
-        A = a.shape[1]
         if self._gaussian:
-            # mean = out[:, :A], var = (out[:, A:] + 1) * 0.5, a = mean + sqrt(var) * z
+            # a = mean + sqrt((out[:, A:] + 1) * 0.5) * z
             v = self._var
-            np.add(out[:, A:], np.float32(1.0), out=v)
+            np.add(self._var_in, np.float32(1.0), out=v)
             np.multiply(v, np.float32(0.5), out=v)
             np.sqrt(v, out=v)
             rng.standard_normal(dtype=np.float32, out=self._z)
             np.multiply(v, self._z, out=v)
             if explore is None:
-                np.add(out[:, :A], v, out=a)
+                np.add(self._mean, v, out=a)
             else:
-                np.copyto(a, out[:, :A])
+                np.copyto(a, self._mean)
                 np.add(a, v, out=a, where=explore)
         else:
-            np.copyto(a, out)
+            np.copyto(a, self._out)
         np.maximum(a, self._low, out=a)  # = np.clip for low <= high, NaN kept
         np.minimum(a, self._high, out=a)
         return a
+
+
+def _bound(value: np.ndarray, n: int) -> np.ndarray | np.float32:
+    """Action bound(s) as float32: one scalar when all equal (numpy's faster path), else (n,)."""
+    row = np.broadcast_to(np.asarray(value, np.float32), (n,)).copy()
+    return row[0] if (row == row[0]).all() else row
 
 
 @dataclass
@@ -218,6 +235,7 @@ class Engine:
         self.counters = EngineCounters()
         self._d = spec.num_params
         self._sigma32 = np.float32(sigma)
+        self._alpha = np.zeros(self._d, np.float32)  # α of the episode being started
         vec = make_vec_env(env_id, env_kwargs, num_envs, max_episode_steps)
         self._vec: VecEnv | None = vec
         try:
@@ -238,6 +256,7 @@ class Engine:
         self._obs_lo = np.zeros((K, 1), np.float64)
         self._obs_hi = np.zeros((K, 1), np.float64)
         self._norm = np.zeros((K, n_obs), np.float64)
+        self._clip: float | None = None  # the obs clip when every slot's is the same
         self._explore = np.ones((K, 1), bool)  # False on evaluation slots (mean action)
         self._evaluating = False  # some slot runs an evaluation episode
         self._ret = np.zeros(K, np.float64)
@@ -368,7 +387,7 @@ class Engine:
         if pair is not None and pair[1] != self._generation:
             self.counters.broken_pairs += 1
             pair = None
-        params = self._policy.params[k]
+        params = self._alpha
         if pair is None and self._evals:
             entry = self._evals[0]
             msg = entry[0]
@@ -376,7 +395,7 @@ class Engine:
             if entry[1] == 0:
                 self._evals.popleft()
             slot.evaluation, slot.seed = True, None
-            params[:] = msg.theta
+            params = msg.theta
         else:
             if pair is not None:
                 slot.offset, slot.sign = pair[0], -1
@@ -390,6 +409,7 @@ class Engine:
             sigma = self._sigma32 if slot.sign == 1 else -self._sigma32
             np.multiply(self.noise.get(slot.offset, self._d), sigma, out=params)
             np.add(params, msg.theta, out=params)
+        self._policy.set(k, params)
         slot.update = msg.update
         self._explore[k] = not slot.evaluation
         self._evaluating = not self._explore.all()
@@ -399,6 +419,8 @@ class Engine:
             self._obs_lo[k] = -msg.obs_clip
             self._obs_hi[k] = msg.obs_clip
             slot.norm = msg
+            # one clip bound for all slots (the usual case) lets numpy take its scalar path
+            self._clip = msg.obs_clip if (self._obs_hi == msg.obs_clip).all() else None
         self._ret[k] = 0.0
         vec.reset(k, None if slot.seeded else reset_seed(self.seed, k))
         slot.seeded = True
@@ -438,11 +460,13 @@ class Engine:
         n = self._norm
         np.subtract(obs, self._obs_mean, out=n)
         np.divide(n, self._obs_std, out=n)
-        np.maximum(n, self._obs_lo, out=n)
+        lo, hi = (self._obs_lo, self._obs_hi) if self._clip is None else (-self._clip, self._clip)
+        np.maximum(n, lo, out=n)
+        np.minimum(n, hi, out=n)
         pol = self._policy
-        np.minimum(n, self._obs_hi, out=pol.x, casting="same_kind")  # min in float64, then cast
-        explore = self._explore if self._evaluating else None
-        a = pol.act(pol.forward(), self._action_rng, explore)
+        np.copyto(pol.x, n, casting="same_kind")
+        pol.forward()
+        a = pol.act(self._action_rng, self._explore if self._evaluating else None)
         ended = vec.step(a)
         np.add(self._ret, vec.reward, out=self._ret)
         self._env_steps += len(self._slots)

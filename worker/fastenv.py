@@ -155,13 +155,33 @@ def _strip_inert(env: gym.Env) -> gym.Env:
     return inner
 
 
+class _Gather:
+    """Rows of a (K, width) float64 buffer filled from each copy's views by one np.concatenate."""
+
+    def __init__(self, views: list[list[np.ndarray]], out: np.ndarray | None = None) -> None:
+        flat = [[v.reshape(-1) for v in row] for row in views]  # contiguous views, no copies
+        width = sum(v.size for v in flat[0])
+        self.rows = np.zeros((len(views), width), np.float64) if out is None else out
+        if self.rows.shape != (len(views), width) or not self.rows.flags.c_contiguous:
+            raise ValueError("gather buffer must be C-contiguous (K, width)")
+        self._flat = self.rows.reshape(-1)
+        self._per_copy = flat
+        self._all = [v for row in flat for v in row]
+
+    def all(self) -> None:
+        np.concatenate(self._all, out=self._flat)
+
+    def one(self, k: int) -> None:
+        np.concatenate(self._per_copy[k], out=self.rows[k])
+
+
 class _MujocoVecEnv(VecEnv):
     """Common part of the MuJoCo fast paths.
 
-    Per copy and step: the control, one ``mj_step(nstep=frame_skip)`` call (plus, for Ant,
-    ``mj_rnePostConstraint``). Then one ``np.concatenate`` gathers every copy's qpos, qvel (and
-    the extra fields a subclass reads) into the rows of ``_gather``; everything else is computed
-    on those rows for all copies at once.
+    Per copy and step: the control and one ``mj_step(nstep=frame_skip)`` call (plus, for Ant,
+    ``mj_rnePostConstraint``). Then a few ``np.concatenate`` calls (:class:`_Gather`) copy the
+    fields the env reads from every copy into contiguous (K, ·) buffers, laid out so that the
+    observation, reward and health are computed for all copies at once on contiguous arrays.
     """
 
     fast = True
@@ -185,17 +205,14 @@ class _MujocoVecEnv(VecEnv):
         self._datas = [e.data for e in self._envs]
         # controls go in through memoryviews of each MjData's ctrl (its memory never moves): a
         # buffer copy from a float64 row costs a quarter of a numpy item assignment
-        self._act64 = np.zeros((len(envs), int(m.nu)), np.float64)
+        K = self.num_envs
+        self._act64 = np.zeros((K, int(m.nu)), np.float64)
         self._act64_rows = [memoryview(row) for row in self._act64]
         self._ctrls = [memoryview(d.ctrl) for d in self._datas]
-        K = self.num_envs
-        self._sources = [[d.qpos, d.qvel, *self._extra_fields(d)] for d in self._datas]
-        width = sum(v.size for v in self._sources[0])
-        self._gather = np.zeros((K, width), np.float64)
-        self._gather_flat = self._gather.reshape(-1)
-        self._slot_sources = [[v.reshape(-1) for v in views] for views in self._sources]
-        self._all_sources = [v for views in self._slot_sources for v in views]
-        self._state = self._gather[:, : self._nq + self._nv]  # [qpos, qvel] per copy
+        self._gathers: list[_Gather] = []  # filled by the subclass
+        # x position of the main body, before and after the step
+        self._x = self._gather([[self._x_view(d)] for d in self._datas]).rows[:, 0]
+        self._x_prev = np.zeros(K, np.float64)
         self._ctrl_cost = np.zeros(K, np.float32)
         self._ctrl_sq = np.zeros((K, self.act_dim), np.float32)
         self._tmp = np.zeros(K, np.float64)
@@ -210,9 +227,14 @@ class _MujocoVecEnv(VecEnv):
         self._reset_state = np.zeros(mujoco.mj_stateSize(m, _INTEGRATION), np.float64)
         mujoco.mj_getState(m, fresh, self._reset_state, _INTEGRATION)
 
-    def _extra_fields(self, data: mujoco.MjData) -> list[np.ndarray]:
-        """Contiguous views of ``data`` gathered after each step besides qpos and qvel."""
-        return []
+    def _gather(self, views: list[list[np.ndarray]], out: np.ndarray | None = None) -> _Gather:
+        g = _Gather(views, out)
+        self._gathers.append(g)
+        return g
+
+    def _x_view(self, data: mujoco.MjData) -> np.ndarray:
+        """The x coordinate the forward reward differentiates: qpos[0] (Ant: the main body's)."""
+        return data.qpos[0:1]
 
     def _reset(self, k: int, seed: int | None) -> np.ndarray:
         # MujocoEnv.reset, step by step: seed np_random; mj_resetData; reset_model: qpos and
@@ -230,7 +252,8 @@ class _MujocoVecEnv(VecEnv):
         d.qpos[:] = self._init_qpos + rng.uniform(low=-scale, high=scale, size=self._nq)
         d.qvel[:] = self._init_qvel + self._qvel_noise(rng, scale)
         mujoco.mj_forward(self._model, d)
-        np.concatenate(self._slot_sources[k], out=self._gather[k])
+        for g in self._gathers:
+            g.one(k)
         self._write_obs(slice(k, k + 1))
         return self.obs[k]
 
@@ -239,7 +262,7 @@ class _MujocoVecEnv(VecEnv):
         return rng.uniform(low=-scale, high=scale, size=self._nv)
 
     def _write_obs(self, rows: slice) -> None:
-        """The observation of copies ``rows`` from their gathered state, into ``obs``."""
+        """The observation of copies ``rows`` from their gathered fields, into ``obs``."""
         raise NotImplementedError
 
     def _step_sims(self, actions: np.ndarray) -> None:
@@ -250,7 +273,16 @@ class _MujocoVecEnv(VecEnv):
         for ctrl, a, d in zip(self._ctrls, self._act64_rows, self._datas, strict=True):
             ctrl[:] = a
             step(m, d, fs)
-        np.concatenate(self._all_sources, out=self._gather_flat)
+        for g in self._gathers:
+            g.all()
+
+    def _forward_velocity(self) -> np.ndarray:
+        """reward = (x_after - x_before) / dt, scaled by the forward weight, into ``reward``."""
+        r = self.reward
+        np.subtract(self._x, self._x_prev, out=r)
+        np.divide(r, self._dt, out=r)
+        _scale(r, self._fw)
+        return r
 
     def _terminate(self) -> bool:
         """terminated = not healthy (if the env terminates when unhealthy); True if any is.
@@ -285,9 +317,15 @@ class _PlanarVecEnv(_MujocoVecEnv):
         self._cw = float(u._ctrl_cost_weight)
         self._hr = float(u._healthy_reward)
         self._term_unhealthy = bool(u._terminate_when_unhealthy)
-        self._p0 = 1 if u._exclude_current_positions_from_observation else 0
-        # health as strict bounds on columns 1.. of [qpos, qvel]: z, angle (and for Hopper every
-        # state entry from index 2); a column with two ranges takes the tighter bound of each side
+        p0 = 1 if u._exclude_current_positions_from_observation else 0
+        # rows [qpos[p0:], qvel]: the observation before qvel is clipped to ±10, which is done
+        # with per-column bounds (±inf on positions: max(x, -inf) == x for every x, NaN too)
+        self._s = self._gather([[d.qpos[p0:], d.qvel] for d in self._datas]).rows
+        n_pos = nq - p0
+        self._obs_lo = np.array([-np.inf] * n_pos + [-10.0] * nv)
+        self._obs_hi = np.array([np.inf] * n_pos + [10.0] * nv)
+        # health as strict bounds on z, angle (and for Hopper every state entry from qpos[2]
+        # on, qvel unclipped); a column with two ranges takes the tighter bound of each side
         # (a < x and b < x  <=>  max(a, b) < x, NaN failing both)
         min_z, max_z = u._healthy_z_range
         min_a, max_a = u._healthy_angle_range
@@ -298,42 +336,35 @@ class _PlanarVecEnv(_MujocoVecEnv):
             lo[1], hi[1] = max(lo[1], float(min_s)), min(hi[1], float(max_s))
             lo += [float(min_s)] * (nq + nv - 3)
             hi += [float(max_s)] * (nq + nv - 3)
-        self._health_cols = slice(1, 1 + len(lo))
+        z_col = 1 - p0  # qpos[1] in the gathered rows
+        self._health = self._s[:, z_col : z_col + len(lo)]
         self._h_lo = np.array(lo, np.float64)
         self._h_hi = np.array(hi, np.float64)
         K = self.num_envs
         self._b1 = np.zeros((K, len(lo)), bool)
         self._b2 = np.zeros((K, len(lo)), bool)
-        self._x_prev = np.zeros(K, np.float64)
 
     def _step(self, actions: np.ndarray) -> bool:
-        st = self._state
-        np.copyto(self._x_prev, st[:, 0])
+        np.copyto(self._x_prev, self._x)
         self._step_sims(actions)
         self._write_obs(slice(None))
         # health
-        cols = st[:, self._health_cols]
+        cols = self._health
         np.less(self._h_lo, cols, out=self._b1)
         np.less(cols, self._h_hi, out=self._b2)
         np.logical_and(self._b1, self._b2, out=self._b1)
         np.logical_and.reduce(self._b1, axis=1, out=self._healthy)  # np.all
         # reward = (fw * ((x_after - x_before) / dt) + healthy * hr) - cw * sum(a^2)
-        r = self.reward
-        np.subtract(st[:, 0], self._x_prev, out=r)
-        np.divide(r, self._dt, out=r)
-        _scale(r, self._fw)
+        r = self._forward_velocity()
         _add_bonus(r, self._healthy, self._hr, self._tmp)
         np.subtract(r, self._control_cost(actions, self._cw), out=r)
         return self._terminate()
 
     def _write_obs(self, rows: slice) -> None:
         # qpos[p0:], clip(qvel, -10, 10)
-        st, nq = self._state[rows], self._nq
-        n_pos = nq - self._p0
-        self.obs[rows, :n_pos] = st[:, self._p0 : nq]
-        vel = self.obs[rows, n_pos:]
-        np.maximum(st[:, nq:], -10.0, out=vel)
-        np.minimum(vel, 10.0, out=vel)
+        obs = self.obs[rows]
+        np.maximum(self._s[rows], self._obs_lo, out=obs)
+        np.minimum(obs, self._obs_hi, out=obs)
 
 
 class _HopperVecEnv(_PlanarVecEnv):
@@ -352,24 +383,20 @@ class _HalfCheetahVecEnv(_MujocoVecEnv):
         u = self._envs[0]
         self._fw = float(u._forward_reward_weight)
         self._cw = float(u._ctrl_cost_weight)
-        self._p0 = 1 if u._exclude_current_positions_from_observation else 0
-        self._x_prev = np.zeros(self.num_envs, np.float64)
+        p0 = 1 if u._exclude_current_positions_from_observation else 0
+        # the observation [qpos[p0:], qvel] is gathered straight into obs
+        self._gather([[d.qpos[p0:], d.qvel] for d in self._datas], out=self.obs)
 
     def _step(self, actions: np.ndarray) -> bool:
-        st = self._state
-        np.copyto(self._x_prev, st[:, 0])
+        np.copyto(self._x_prev, self._x)
         self._step_sims(actions)
-        self._write_obs(slice(None))
         # reward = fw * ((x_after - x_before) / dt) - cw * sum(a^2)
-        r = self.reward
-        np.subtract(st[:, 0], self._x_prev, out=r)
-        np.divide(r, self._dt, out=r)
-        _scale(r, self._fw)
+        r = self._forward_velocity()
         np.subtract(r, self._control_cost(actions, self._cw), out=r)
         return False  # never terminates
 
     def _write_obs(self, rows: slice) -> None:
-        self.obs[rows] = self._state[rows, self._p0 :]  # qpos[p0:], qvel
+        pass  # gathered into obs
 
     def _qvel_noise(self, rng: np.random.Generator, scale: float) -> np.ndarray:
         return scale * rng.standard_normal(self._nv)
@@ -390,21 +417,22 @@ class _AntVecEnv(_MujocoVecEnv):
         self._term_unhealthy = bool(u._terminate_when_unhealthy)
         self._min_z, self._max_z = (float(v) for v in u._healthy_z_range)
         self._cf_lo, self._cf_hi = (float(v) for v in u._contact_force_range)
-        self._p0 = 2 if u._exclude_current_positions_from_observation else 0
+        p0 = 2 if u._exclude_current_positions_from_observation else 0
         self._with_cfrc = bool(u._include_cfrc_ext_in_observation)
-        n_cf = 6 * int(u.model.nbody)
-        # gathered rows: [qpos, qvel, xpos of the main body (x, y), cfrc_ext (nbody × 6)]
-        self._xy = self._gather[:, nq + nv : nq + nv + 2]
-        self._cfrc = self._gather[:, nq + nv + 2 :]
-        self._xy_prev = np.zeros((K, 2), np.float64)
-        self._cf = np.zeros((K, n_cf), np.float64)  # contact forces, clipped (bodies 0..)
+        # rows [qpos[p0:], qvel, qpos[:p0]]: the state vector (in another order, which its
+        # finiteness does not care about) whose first columns are the observation's
+        s = self._gather([[d.qpos[p0:], d.qvel, d.qpos[:p0]] for d in self._datas]).rows
+        self._s = s
+        self._n_obs_state = nq - p0 + nv
+        self._z = s[:, 2 - p0]  # qpos[2]
+        self._cfrc = self._gather([[d.cfrc_ext] for d in self._datas]).rows  # (K, nbody × 6)
+        self._cf = np.zeros_like(self._cfrc)  # contact forces, clipped (bodies 0..)
         self._finite = np.zeros((K, nq + nv), bool)
         self._b = np.zeros(K, bool)
         self._contact_cost = np.zeros(K, np.float64)
-        self._n_pos = nq - self._p0
 
-    def _extra_fields(self, data: mujoco.MjData) -> list[np.ndarray]:
-        return [data.xpos[self._body, :2], data.cfrc_ext]
+    def _x_view(self, data: mujoco.MjData) -> np.ndarray:
+        return data.xpos[self._body, 0:1]
 
     def _reset(self, k: int, seed: int | None) -> np.ndarray:
         # mj_resetData zeroes cfrc_ext, which mj_forward does not compute and the reset
@@ -417,56 +445,47 @@ class _AntVecEnv(_MujocoVecEnv):
 
     def _write_obs(self, rows: slice) -> None:
         # qpos[p0:], qvel, clip(cfrc_ext[1:]) (the contact forces of bodies 1..)
-        st, nq, n_pos, nv = self._state[rows], self._nq, self._n_pos, self._nv
+        n = self._n_obs_state
         obs = self.obs[rows]
-        obs[:, :n_pos] = st[:, self._p0 : nq]
-        obs[:, n_pos : n_pos + nv] = st[:, nq:]
+        obs[:, :n] = self._s[rows, :n]
         if self._with_cfrc:
-            cf = obs[:, n_pos + nv :]
+            cf = obs[:, n:]
             np.maximum(self._cfrc[rows, 6:], self._cf_lo, out=cf)
             np.minimum(cf, self._cf_hi, out=cf)
 
     def _step_sims(self, actions: np.ndarray) -> None:
-        step, rne, m, fs = (
-            mujoco.mj_step,
-            mujoco.mj_rnePostConstraint,
-            self._model,
-            self._frame_skip,
-        )
+        step, rne = mujoco.mj_step, mujoco.mj_rnePostConstraint
+        m, fs = self._model, self._frame_skip
         np.copyto(self._act64, actions)
         for ctrl, a, d in zip(self._ctrls, self._act64_rows, self._datas, strict=True):
             ctrl[:] = a
             step(m, d, fs)
             rne(m, d)
-        np.concatenate(self._all_sources, out=self._gather_flat)
+        for g in self._gathers:
+            g.all()
 
     def _step(self, actions: np.ndarray) -> bool:
-        st, nq, n_pos = self._state, self._nq, self._n_pos
-        np.copyto(self._xy_prev, self._xy)
+        np.copyto(self._x_prev, self._x)
         self._step_sims(actions)
         # contact forces = clip(cfrc_ext, lo, hi)
-        cf = self._cf
+        cf, n = self._cf, self._n_obs_state
         np.maximum(self._cfrc, self._cf_lo, out=cf)
         np.minimum(cf, self._cf_hi, out=cf)
-        # observation: qpos[p0:], qvel, contact forces of bodies 1..
+        # observation: qpos[p0:], qvel, contact forces of bodies 1.. (= _write_obs)
         obs = self.obs
-        obs[:, :n_pos] = st[:, self._p0 : nq]
-        obs[:, n_pos : n_pos + self._nv] = st[:, nq:]
+        obs[:, :n] = self._s[:, :n]
         if self._with_cfrc:
-            obs[:, n_pos + self._nv :] = cf[:, 6:]  # = _write_obs, with cf already clipped
-        # health: all of [qpos, qvel] finite and min_z <= z <= max_z
-        np.isfinite(st, out=self._finite)
+            obs[:, n:] = cf[:, 6:]
+        # health: the state vector all finite and min_z <= z <= max_z
+        np.isfinite(self._s, out=self._finite)
         np.logical_and.reduce(self._finite, axis=1, out=self._healthy)  # np.all
-        z = st[:, 2]
+        z = self._z
         np.less_equal(self._min_z, z, out=self._b)
         np.logical_and(self._healthy, self._b, out=self._healthy)
         np.less_equal(z, self._max_z, out=self._b)
         np.logical_and(self._healthy, self._b, out=self._healthy)
         # reward = (x_velocity * fw + healthy * hr) - (ctrl_cost + contact_cost)
-        r = self.reward
-        np.subtract(self._xy[:, 0], self._xy_prev[:, 0], out=r)
-        np.divide(r, self._dt, out=r)
-        _scale(r, self._fw)
+        r = self._forward_velocity()
         _add_bonus(r, self._healthy, self._hr, self._tmp)
         cc = self._contact_cost
         np.square(cf, out=cf)  # cf is rebuilt from cfrc_ext at the next step

@@ -114,20 +114,23 @@ class PlainWorker:
 
 @pytest.mark.parametrize("kind", ["gaussian-mlp", "mlp", "linear"])
 @pytest.mark.parametrize("K", [1, 5])
-def test_batched_forward_and_actions_equal_the_protocol_per_theta(kind, K):
+@pytest.mark.parametrize("uniform_bounds", [True, False])
+def test_batched_forward_and_actions_equal_the_protocol_per_theta(kind, K, uniform_bounds):
     spec = PolicySpec(kind, obs_dim=11, act_dim=3, hidden=(64, 64))
     rng = np.random.default_rng(1)
     low, high = np.full(3, -0.8, np.float32), np.full(3, 0.9, np.float32)
+    if not uniform_bounds:
+        low, high = np.array([-0.8, -0.2, -1.0], np.float32), np.array([0.9, 0.3, 0.5], np.float32)
     pol = BatchedPolicy(spec, K, low, high)
     thetas = [spec.init(rng) + rng.standard_normal(spec.num_params, np.float32) for _ in range(K)]
     for k, th in enumerate(thetas):
-        pol.params[k] = th
+        pol.set(k, th)
     x = rng.standard_normal((K, spec.obs_dim)).astype(np.float32) * 3
     out = pol.forward(x).copy()
     for k in range(K):
         np.testing.assert_array_equal(out[k], forward(spec, thetas[k], x[k : k + 1])[0])
     explore = np.array([[k % 2 == 0] for k in range(K)])
-    got = pol.act(out, np.random.default_rng(4), explore).copy()
+    got = pol.act(np.random.default_rng(4), explore).copy()
     ref_rng = np.random.default_rng(4)
     for k in range(K):
         if explore[k, 0] or spec.kind != "gaussian-mlp":
