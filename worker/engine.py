@@ -7,13 +7,14 @@ Evaluation episodes of θ_u itself (mean action, ``seed=None``) run when a θ me
 (its ``eval_quota``). Observations are standardized with the message's mean/std and clipped to
 ±obs_clip (appendix A.2), exactly as :func:`dfd.protocol.normalizer.normalize` does.
 
-Speed is the simulator's. The K slots hold K *different* parameter vectors stacked in one (K, d)
-array, so each layer of the policy is one ``np.matmul`` over (K, 1, in) @ (K, in, out): numpy runs
+Speed is the simulator's. The K slots hold K *different* parameter vectors, stacked layer by
+layer, so each layer of the policy is one ``np.matmul`` over (K, 1, in) @ (K, in, out): numpy runs
 the same per-row BLAS call as :func:`dfd.protocol.policy.forward` on one observation, so actions
-are bit for bit those of :class:`~dfd.protocol.policy.Policy`. The environments are stepped by
-:mod:`dfd.worker.fastenv` (gymnasium's semantics, MuJoCo stepped directly). The hot loop only
-writes into preallocated buffers; raw observations are buffered and pushed into the running
-statistics in blocks, never per step per slot.
+are bit for bit those of :class:`~dfd.protocol.policy.Policy` (``np.einsum`` would be 2-3x slower
+here and sums in another order). The environments are stepped by :mod:`dfd.worker.fastenv`
+(gymnasium's semantics, MuJoCo stepped directly). The hot loop only writes into preallocated
+buffers; raw observations are buffered and pushed into the running statistics in blocks, never
+per step per slot.
 
 Random streams, all derived from the engine's ``seed`` (:func:`rng_for`, :func:`reset_seed`):
 noise-table offsets; Gaussian action noise, one (K, A) float32 block per step, so that with K = 1
@@ -405,7 +406,7 @@ class Engine:
                     slot.pair = (slot.offset, self._generation)
             slot.evaluation = False
             slot.seed = signed_seed(slot.offset, slot.sign)
-            # α = θ + (sign σ) ε, once per episode, into this slot's row of the stacked weights
+            # α = θ + (sign σ) ε, once per episode, then loaded into this slot's rows
             sigma = self._sigma32 if slot.sign == 1 else -self._sigma32
             np.multiply(self.noise.get(slot.offset, self._d), sigma, out=params)
             np.add(params, msg.theta, out=params)
