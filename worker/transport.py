@@ -159,6 +159,26 @@ class TransportStopError(Exception):
     """Stopped before a session could be opened."""
 
 
+WAIT_BEFORE_CLOSE = "transport/link/tx/queue/congestion_control/block/wait_before_close"
+ZENOH_DEFAULT_WAIT_BEFORE_CLOSE_US = 5_000_000
+
+
+def hold_blocked_puts(config: zenoh.Config) -> None:
+    """Let a put blocked by a stalled learner wait up to the lease, not Zenoh's 5 s.
+
+    Results go out with BLOCK, so when the learner stops draining (a SIGSTOP, a long pause) and
+    the socket buffers are full, a put waits. Zenoh closes a transport whose BLOCK messages
+    waited `wait_before_close` (5 s by default), and what the worker puts until it reconnects is
+    lost. Waiting up to the lease instead keeps the transport through any stall the lease
+    tolerates (a learner silent for longer is given up on by Zenoh anyway). A value other than
+    Zenoh's default set in --zenoh-config is kept.
+    """
+    if json.loads(config.get_json(WAIT_BEFORE_CLOSE)) != ZENOH_DEFAULT_WAIT_BEFORE_CLOSE_US:
+        return
+    lease_ms = json.loads(config.get_json("transport/link/tx/lease"))
+    config.insert_json5(WAIT_BEFORE_CLOSE, json.dumps(int(lease_ms) * 1000))
+
+
 def _open_session(
     *,
     mode: str,
@@ -183,6 +203,7 @@ def _open_session(
             multicast=multicast,
             connect_timeout_s=2.0,
         )
+        hold_blocked_puts(config)
         try:
             return zenoh.open(config)
         except zenoh.ZError as exc:
