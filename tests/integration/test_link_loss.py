@@ -1,0 +1,236 @@
+"""Link loss across hosts: a worker host's cable is pulled for 15 s while the run goes on.
+
+Three test hosts (network namespaces on one bridge, tests/netns.py): the learner on one, a worker
+on each of the two others, over TCP as on real machines. Once both workers' results are in, one
+worker host's link goes down for 15 s (longer than Zenoh's 10 s lease, so both ends give the
+connection up) and comes back. The learner must go on updating from the other worker meanwhile
+(paper, section "DFD Implementation": no update waits for a particular worker), and the cut
+worker must reconnect on its own and have its results used again, without being restarted.
+
+A small recorder process on the learner's host subscribes to the results keys and writes one
+line per message (wall time, worker, records), so the test can tell results sent before the cut
+from results sent after it.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from tests.integration.helpers import read_metrics, read_summary, wait_for
+from tests.netns import Host, NetnsLab, netns_unavailable_reason
+
+pytestmark = [pytest.mark.netns, pytest.mark.slow]
+
+ENV = "InvertedPendulum-v5"
+NOISE_SIZE = 4_194_304
+RUN_ID = "linkloss"
+PORT = 7447  # inside the lab's own namespaces
+CUT_S = 15.0
+
+RECORDER = r"""
+import json, signal, sys, threading, time
+import zenoh
+from dfd.protocol.keys import Keys, parse_results_key_worker
+from dfd.protocol.records import decode_results
+from dfd.protocol.zenoh_config import build_config
+
+endpoint, run_id, path = sys.argv[1:4]
+stop = threading.Event()
+signal.signal(signal.SIGTERM, lambda s, f: stop.set())
+signal.signal(signal.SIGINT, lambda s, f: stop.set())
+out = open(path, "a", buffering=1)
+lock = threading.Lock()
+
+def on_result(sample):
+    inc, worker = parse_results_key_worker(str(sample.key_expr))
+    n = len(decode_results(sample.payload.to_bytes()))
+    with lock:
+        out.write(json.dumps({"t": time.time(), "worker": worker, "n": n}) + "\n")
+
+while not stop.is_set():
+    try:
+        session = zenoh.open(build_config(mode="client", connect=(endpoint,), connect_timeout_s=2))
+        break
+    except zenoh.ZError:
+        time.sleep(0.2)
+else:
+    sys.exit(0)
+sub = session.declare_subscriber(Keys(run_id).results_all, on_result)
+print("ready", flush=True)
+stop.wait()
+sub.undeclare()
+session.close()
+"""
+
+
+@pytest.fixture
+def lab() -> Iterator[NetnsLab]:
+    reason = netns_unavailable_reason()
+    if reason is not None:
+        pytest.skip(f"cannot build network-namespace test hosts: {reason}")
+    with NetnsLab() as lab:
+        yield lab
+
+
+def _learner_cmd(run_dir: Path, listen: str) -> list[str]:
+    return [
+        sys.executable,
+        "-m",
+        "dfd.learner",
+        "serve",
+        "--env",
+        ENV,
+        "--run-id",
+        RUN_ID,
+        "--run-dir",
+        str(run_dir),
+        "--listen",
+        listen,
+        "--noise-size",
+        str(NOISE_SIZE),
+        "--total-timesteps",
+        "1e9",
+        "--policy",
+        "linear",
+        "--sigma",
+        "0.1",
+        "--batch-size",
+        "20",
+        "--eval-every",
+        "2",
+        "--eval-episodes",
+        "4",
+        "--seed",
+        "3",
+        "--progress",
+        "log",
+    ]
+
+
+def _worker_cmd(connect: str) -> list[str]:
+    return [
+        sys.executable,
+        "-m",
+        "dfd.worker",
+        "--connect",
+        connect,
+        "--run-id",
+        RUN_ID,
+        "--envs-per-proc",
+        "2",
+        "--wait-s",
+        "60",
+    ]
+
+
+def _read_lines(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    return [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()]
+
+
+def _rows(run_dir: Path) -> list[dict]:
+    if not (run_dir / "metrics.jsonl").exists():
+        return []
+    return [m for m in read_metrics(run_dir) if "timesteps" in m]
+
+
+def run_link_loss(lab: NetnsLab, tmp_path: Path, cut_s: float = CUT_S) -> dict:
+    """The scenario; returns its figures (checked by the test, printed by bench/fault_matrix)."""
+    server = lab.add_host("learner")
+    kept, cut = lab.add_host("wkept"), lab.add_host("wcut")
+    endpoint = f"tcp/{server.ip}:{PORT}"
+    run_dir = tmp_path / "run"
+    record = tmp_path / "results.jsonl"
+
+    def start(host: Host, argv: list[str], name: str) -> subprocess.Popen:
+        with (tmp_path / f"{name}.log").open("w") as log:
+            return host.popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+
+    learner = start(server, _learner_cmd(run_dir, endpoint), "learner")
+    recorder = start(server, [sys.executable, "-c", RECORDER, endpoint, RUN_ID, str(record)], "rec")
+    assert wait_for(lambda: "ready" in (tmp_path / "rec.log").read_text(), timeout=60), (
+        "the recorder did not start"
+    )
+    assert recorder.poll() is None
+    workers = {
+        "kept": start(kept, _worker_cmd(endpoint), "worker-kept"),
+        "cut": start(cut, _worker_cmd(endpoint), "worker-cut"),
+    }
+    host = socket.gethostname()
+    ids = {name: f"{host}-{p.pid}-0" for name, p in workers.items()}
+
+    def seen(name: str, after: float = 0.0) -> int:
+        return sum(
+            m["n"] for m in _read_lines(record) if m["worker"] == ids[name] and m["t"] > after
+        )
+
+    assert wait_for(lambda: seen("kept") > 0 and seen("cut") > 0, timeout=90), (
+        "the workers' results never arrived"
+    )
+    assert wait_for(lambda: len(_rows(run_dir)) >= 3, timeout=60)
+    rows_at_cut = len(_rows(run_dir))
+    with cut.link_down():
+        t_cut = time.time()
+        time.sleep(cut_s)
+        rows_at_restore = len(_rows(run_dir))
+    t_restore = time.time()
+    # the cut worker's first results after the link came back
+    back = wait_for(lambda: seen("cut", after=t_restore) > 0, timeout=60, interval=0.2)
+    t_back = time.time()
+    assert back, "the cut worker's results never came back"
+    rows_at_back = len(_rows(run_dir))
+    assert wait_for(lambda: len(_rows(run_dir)) >= rows_at_back + 5, timeout=60)
+    learner.send_signal(signal.SIGINT)
+    code = learner.wait(timeout=60)
+    worker_codes = {name: p.wait(timeout=30) for name, p in workers.items()}
+    rows = _rows(run_dir)
+    return {
+        "code": code,
+        "worker_codes": worker_codes,
+        "summary": read_summary(run_dir),
+        "rows": rows,
+        "rows_at_cut": rows_at_cut,
+        "rows_at_restore": rows_at_restore,
+        "ids": ids,
+        "cut_before": seen("cut") - seen("cut", after=t_cut),
+        # what crossed the link while it was down (0.5 s for packets already on the wire)
+        "cut_during": seen("cut", after=t_cut + 0.5) - seen("cut", after=t_restore),
+        "cut_after": seen("cut", after=t_restore),
+        "kept_during": seen("kept", after=t_cut) - seen("kept", after=t_restore),
+        "reconnect_s": t_back - t_restore,
+        "worker_logs": {n: (tmp_path / f"worker-{n}.log").read_text() for n in workers},
+    }
+
+
+def test_a_worker_host_loses_its_link_for_15_s(lab, tmp_path):
+    out = run_link_loss(lab, tmp_path)
+    summary, rows = out["summary"], out["rows"]
+    assert out["code"] == 0 and summary["stop_reason"] == "SIGINT", summary
+    # the learner kept updating from the other host while the link was down ...
+    assert out["rows_at_restore"] > out["rows_at_cut"]
+    assert out["kept_during"] > 0
+    assert out["cut_during"] == 0, "results crossed a link that was down"
+    # ... and after the link came back
+    assert len(rows) > out["rows_at_restore"]
+    # it saw the cut worker go (its lease ran out) and come back, without a restart
+    counts = [m["workers"] for m in rows]
+    during = counts[out["rows_at_cut"] : out["rows_at_restore"]]
+    assert 1 in during, "the learner never noticed the cut worker was gone"
+    assert counts[-1] == 2
+    # the cut worker's results were used again: the learner took in more of them than it
+    # could have received before the link came back
+    used = summary["results_by_worker"]
+    assert set(used) == set(out["ids"].values())
+    assert out["cut_after"] > 0
+    assert used[out["ids"]["cut"]] > out["cut_before"], (used, out["cut_before"])
+    assert out["worker_codes"] == {"kept": 0, "cut": 0}, out["worker_logs"]
