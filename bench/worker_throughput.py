@@ -22,6 +22,7 @@ touched; they are shared by every worker process on the host).
 
     python bench/worker_throughput.py                          # the full table (several minutes)
     python bench/worker_throughput.py --envs Hopper-v5 --ks 16 --rounds 3 --slice 0.3
+    python bench/worker_throughput.py --no-terminate   # 1000-step episodes everywhere
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ ENVS = ["Hopper-v5", "Walker2d-v5", "HalfCheetah-v5", "Ant-v5"]
 SIGMA = 0.02
 
 
-def _setup(env_id: str, noise_seed: int, noise_size: int) -> tuple[Any, Any, Any, Any]:
+def _setup(env_id: str, kwargs: dict, noise: tuple) -> tuple[Any, Any, Any, Any]:
     import gymnasium as gym
     import numpy as np
 
@@ -48,7 +49,7 @@ def _setup(env_id: str, noise_seed: int, noise_size: int) -> tuple[Any, Any, Any
     from dfd.protocol.noise import NoiseTable
     from dfd.protocol.policy import PolicySpec
 
-    env = gym.make(env_id)
+    env = gym.make(env_id, **kwargs)
     spec = PolicySpec.from_spaces("gaussian-mlp", env.observation_space, env.action_space)
     msg = ThetaMessage(
         incarnation=1,
@@ -58,7 +59,7 @@ def _setup(env_id: str, noise_seed: int, noise_size: int) -> tuple[Any, Any, Any
         obs_std=np.ones(spec.obs_dim, np.float32),
         obs_clip=5.0,
     )
-    return env, spec, msg, NoiseTable.shared(noise_seed, noise_size)
+    return env, spec, msg, NoiseTable.shared(*noise)
 
 
 class _Plain:
@@ -122,11 +123,11 @@ class _Plain:
 class _Raw:
     """mj_step alone from recorded states, timed call by call."""
 
-    def __init__(self, env_id: str, states: Any, rne: bool) -> None:
+    def __init__(self, env_id: str, kwargs: dict, states: Any, rne: bool) -> None:
         import gymnasium as gym
         import mujoco
 
-        u = gym.make(env_id).unwrapped
+        u = gym.make(env_id, **kwargs).unwrapped
         self.m, self.d, self.fs = u.model, u.data, u.frame_skip
         self.states, self.rne, self.i = states, rne, 0
         self.what = mujoco.mjtState.mjSTATE_INTEGRATION
@@ -153,21 +154,33 @@ class _Raw:
 
 
 def _compare_child(
-    env_id: str, ks: list[int], rounds: int, slice_s: float, n_states: int, noise: tuple
+    env_id: str,
+    kwargs: dict,
+    ks: list[int],
+    rounds: int,
+    slice_s: float,
+    n_states: int,
+    noise: tuple,
 ) -> dict[str, list[dict]]:
     from dfd.worker.engine import Engine
 
-    env, spec, msg, table = _setup(env_id, *noise)
+    env, spec, msg, table = _setup(env_id, kwargs, noise)
     plain = _Plain(env, spec, msg, table)
     states = plain.record(n_states)
-    raws = {"raw": _Raw(env_id, states, rne=False)}
+    raws = {"raw": _Raw(env_id, kwargs, states, rne=False)}
     if env_id.startswith("Ant"):
-        raws["raw+rne"] = _Raw(env_id, states, rne=True)
+        raws["raw+rne"] = _Raw(env_id, kwargs, states, rne=True)
     clock = time.perf_counter
     engines, sim_time = {}, {}
     for K in ks:
         eng = Engine(
-            env_id=env_id, env_kwargs={}, spec=spec, noise=table, sigma=SIGMA, num_envs=K, seed=K
+            env_id=env_id,
+            env_kwargs=kwargs,
+            spec=spec,
+            noise=table,
+            sigma=SIGMA,
+            num_envs=K,
+            seed=K,
         )
         eng.set_theta(msg)
         engines[f"K={K}"] = eng
@@ -217,18 +230,20 @@ def _time_sim_loop(eng: Any, clock: Any) -> list[float]:
     return total
 
 
-def _worker_child(env_id: str, K: int, seconds: float, update_every: float, noise: tuple) -> dict:
+def _worker_child(
+    env_id: str, kwargs: dict, K: int, seconds: float, update_every: float, noise: tuple
+) -> dict:
     import numpy as np
 
     from dfd.protocol.normalizer import encode_obs_delta
     from dfd.protocol.records import encode_results
     from dfd.worker.engine import Engine
 
-    env, spec, msg, table = _setup(env_id, *noise)
+    env, spec, msg, table = _setup(env_id, kwargs, noise)
     env.close()
     rng = np.random.default_rng(2)
     eng = Engine(
-        env_id=env_id, env_kwargs={}, spec=spec, noise=table, sigma=SIGMA, num_envs=K, seed=3
+        env_id=env_id, env_kwargs=kwargs, spec=spec, noise=table, sigma=SIGMA, num_envs=K, seed=3
     )
     eng.set_theta(msg)
     clock = time.perf_counter
@@ -320,11 +335,18 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--worker-seconds", type=float, default=6.0, help="worker run per K (0: skip)")
     p.add_argument("--update-every", type=float, default=0.25, help="seconds between new θ")
     p.add_argument("--noise-size", type=int, default=DEFAULT_TABLE_SIZE)
+    p.add_argument(
+        "--no-terminate", action="store_true",
+        help="Hopper, Walker2d, Ant with terminate_when_unhealthy=False: every episode runs to "
+        "the time limit, as a trained policy's do (no per-episode costs every ~20 steps)",
+    )  # fmt: skip
     args = p.parse_args(argv)
     ks = args.ks or sorted({1, 4, 8, DEFAULT_ENVS_PER_PROC, 32})
     noise = (DEFAULT_TABLE_SEED, args.noise_size)
     NoiseTable.shared(*noise)  # build the host's table once, before the children map it
     print(f"machine: {_machine()}; load average {os.getloadavg()[0]:.2f} at start")
+    if args.no_terminate:
+        print("terminate_when_unhealthy=False for Hopper, Walker2d and Ant")
     print(
         f"{args.rounds} rounds x {args.slice:g} s slices; worker runs {args.worker_seconds:g} s; "
         f"default K = {DEFAULT_ENVS_PER_PROC}",
@@ -336,12 +358,17 @@ def main(argv: list[str] | None = None) -> None:
         "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for env_id in args.envs:
-        per = _in_child(_compare_child, env_id, ks, args.rounds, args.slice, args.states, noise)
+        kwargs = {"terminate_when_unhealthy": False} if args.no_terminate and env_id in (
+            "Hopper-v5", "Walker2d-v5", "Ant-v5"
+        ) else {}  # fmt: skip
+        per = _in_child(
+            _compare_child, env_id, kwargs, ks, args.rounds, args.slice, args.states, noise
+        )
         workers = {}
         if args.worker_seconds > 0:
             for K in ks:
                 workers[f"K={K}"] = _in_child(
-                    _worker_child, env_id, K, args.worker_seconds, args.update_every, noise
+                    _worker_child, env_id, kwargs, K, args.worker_seconds, args.update_every, noise
                 )
         for name, rs in per.items():
             rate = statistics.median(r["rate"] for r in rs)
