@@ -4,6 +4,12 @@ Subscriptions are callbacks that only copy the payload into a bounded inbox (`In
 threads always drain: with BLOCK congestion control a consumer that stalls makes the publisher's
 transport close after 5 s. Decoding and validation happen on the learner's own loop. When the
 inbox is full (the learner is far behind), new messages are dropped and counted, never blocking.
+
+θ goes out with DROP congestion control: a worker that does not drain (stopped, or on a link
+slower than the θ messages) misses θ messages instead of holding the learner's put. With BLOCK,
+one SIGSTOPped worker (d = 67k, 8 updates/s) filled its socket buffers in ~3 s and then stalled
+every update of the run for 5 s, until Zenoh closed that worker's transport. A worker only ever
+uses the newest θ, and the loop sends θ_u again after 2 s without an update.
 """
 
 from __future__ import annotations
@@ -77,7 +83,9 @@ class LearnerTransport:
         self._workers: set[str] = set()
         self._lock = threading.Lock()
         block = zenoh.CongestionControl.BLOCK
-        self._theta_pub = session.declare_publisher(keys.theta, congestion_control=block)
+        self._theta_pub = session.declare_publisher(
+            keys.theta, congestion_control=zenoh.CongestionControl.DROP
+        )
         self._control_pub = session.declare_publisher(keys.control, congestion_control=block)
         self._decls = [
             session.declare_subscriber(keys.results_all, self._on_results),
