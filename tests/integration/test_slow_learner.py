@@ -43,7 +43,7 @@ RSS_GROWTH_LIMIT = 64 * 2**20
 a few MB of results, and the inbox and the batcher's pending queue are bounded."""
 
 
-def _learner_cmd(run_dir: Path, port: int, budget: int) -> list[str]:
+def _learner_cmd(run_dir: Path, port: int, budget: int, *policy: str) -> list[str]:
     return cli(
         "dfd-learner",
         "serve",
@@ -59,8 +59,7 @@ def _learner_cmd(run_dir: Path, port: int, budget: int) -> list[str]:
         str(NOISE_SIZE),
         "--total-timesteps",
         str(budget),
-        "--policy",
-        "linear",
+        *(policy or ("--policy", "linear")),
         "--sigma",
         "0.1",
         "--batch-size",
@@ -264,9 +263,8 @@ def run_slow_learner(tmp_path: Path, stop_s: float = STOP_S, budget: int = 700_0
     }
 
 
-@pytest.mark.slow
-def test_a_stopped_learner_drops_no_worker_and_catches_up(tmp_path):
-    out = run_slow_learner(tmp_path)
+def check_slow_learner(out: dict) -> None:
+    """The scenario's claims about `out`; raises AssertionError naming the first that fails."""
     summary, rows = out["summary"], out["rows"]
     assert out["code"] == 0
     assert summary["completed"] is True and summary["stop_reason"] == "budget", summary
@@ -293,3 +291,87 @@ def test_a_stopped_learner_drops_no_worker_and_catches_up(tmp_path):
     # bounded memory
     assert out["rss_peak"] - out["mem_before"]["VmRSS"] < RSS_GROWTH_LIMIT, out
     assert out["hwm"] - out["mem_before"]["VmRSS"] < RSS_GROWTH_LIMIT, out
+
+
+@pytest.mark.slow
+def test_a_stopped_learner_drops_no_worker_and_catches_up(tmp_path):
+    check_slow_learner(run_slow_learner(tmp_path))
+
+
+# ====================================================================== a stopped worker
+
+BIG_POLICY = ("--policy", "gaussian-mlp", "--hidden", "512,512")
+"""d = 266,754: a θ message of about 1 MB, so a stopped worker's socket buffers fill in seconds."""
+
+
+def run_stopped_worker(tmp_path: Path, stop_s: float = STOP_S) -> dict:
+    """Two workers; one is stopped with SIGSTOP while the learner keeps broadcasting θ; the
+    learner is stopped with SIGINT a few updates after SIGCONT."""
+    port = free_port()
+    run_dir = tmp_path / "run"
+    learner = _spawn(_learner_cmd(run_dir, port, 10**9, *BIG_POLICY), tmp_path / "learner.log")
+    workers = [_spawn(_worker_cmd(port, 10 * i), tmp_path / f"worker{i}.log") for i in range(2)]
+    stopped = workers[1]
+    try:
+        assert wait_for(
+            lambda: len(_rows(run_dir)) >= 5 and all(tcp_connections(w.pid, port) for w in workers),
+            timeout=90,
+        ), "the run did not start"
+        conns_before = {w.pid: tcp_connections(w.pid, port) for w in workers}
+        rows_at_stop = len(_rows(run_dir))
+        stopped.send_signal(signal.SIGSTOP)
+        t_stop = time.monotonic()
+        try:
+            time.sleep(stop_s)
+            rows_at_cont = len(_rows(run_dir))
+        finally:
+            stopped.send_signal(signal.SIGCONT)
+        stopped_s = time.monotonic() - t_stop
+        time.sleep(2.0)
+        conns_after = {w.pid: tcp_connections(w.pid, port) for w in workers}
+        n = len(_rows(run_dir))
+        assert wait_for(lambda: len(_rows(run_dir)) >= n + 5, timeout=60), "no updates after"
+        learner.send_signal(signal.SIGINT)
+        code = learner.wait(timeout=60)
+        worker_codes = [w.wait(timeout=30) for w in workers]
+    finally:
+        for p in [learner, *workers]:
+            if p.poll() is None:
+                p.send_signal(signal.SIGCONT)
+                p.kill()
+                p.wait()
+    rows = _rows(run_dir)
+    walls = [m["wall_s"] for m in rows[rows_at_stop - 1 : rows_at_cont + 1]]
+    return {
+        "code": code,
+        "worker_codes": worker_codes,
+        "summary": read_summary(run_dir),
+        "rows": rows,
+        "rows_at_stop": rows_at_stop,
+        "rows_at_cont": rows_at_cont,
+        "stopped_s": stopped_s,
+        "conns_before": conns_before,
+        "conns_after": conns_after,
+        "longest_update_gap_s": max(b - a for a, b in zip(walls, walls[1:], strict=False)),
+        "worker_ids": {f"{socket.gethostname()}-{w.pid}-0" for w in workers},
+    }
+
+
+def check_stopped_worker(out: dict) -> None:
+    """The scenario's claims about `out`; raises AssertionError naming the first that fails."""
+    summary, rows = out["summary"], out["rows"]
+    assert out["code"] == 0 and summary["stop_reason"] == "SIGINT", summary
+    # the learner went on updating from the other worker while one was stopped ...
+    assert out["rows_at_cont"] > out["rows_at_stop"] + 2
+    # ... and did not give the stopped one up: same sockets, always two workers
+    assert all(out["conns_before"].values())
+    assert out["conns_after"] == out["conns_before"]
+    assert all(m["workers"] == 2 for m in rows[out["rows_at_stop"] :])
+    # the stopped worker's results were used again after SIGCONT
+    assert set(summary["results_by_worker"]) == out["worker_ids"]
+    assert out["worker_codes"] == [0, 0]
+
+
+@pytest.mark.slow
+def test_a_stopped_worker_holds_up_nothing(tmp_path):
+    check_stopped_worker(run_stopped_worker(tmp_path))
