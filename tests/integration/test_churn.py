@@ -148,6 +148,7 @@ def run_churn(
         "summary": read_summary(run_dir),
         "rows": rows,
         "kills": done,
+        "kills_asked": kills,
         "events": events,
         "t_churn": t_churn,
         "t_churn_end": t_churn_end,
@@ -160,11 +161,10 @@ def run_churn(
     }
 
 
-@pytest.mark.slow
-def test_workers_killed_and_restarted_during_a_run(tmp_path):
-    out = run_churn(tmp_path)
+def check_churn(out: dict) -> None:
+    """The scenario's claims about `out`; raises AssertionError naming the first that fails."""
     summary, rows = out["summary"], out["rows"]
-    assert out["kills"] == 8, "the run ended before the churn did: raise the budget"
+    assert out["kills"] == out["kills_asked"], "the run ended before the churn did"
     assert out["code"] == 0
     assert summary["completed"] is True and summary["stop_reason"] == "budget", summary
     # updates went on through the churn and after it
@@ -184,3 +184,8 @@ def test_workers_killed_and_restarted_during_a_run(tmp_path):
     assert len(used) > 3, "no replacement worker's result was used"
     # the survivors exited on the learner's end-of-run message
     assert out["worker_codes"] == [0, 0, 0]
+
+
+@pytest.mark.slow
+def test_workers_killed_and_restarted_during_a_run(tmp_path):
+    check_churn(run_churn(tmp_path))

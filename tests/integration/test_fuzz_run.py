@@ -586,6 +586,7 @@ def run_fuzzed(tmp_path: Path, n_payloads: int, budget: int, seed: int = 0) -> d
     summary = read_summary(run_dir)
     return {
         "plan": plan,
+        "n_asked": n_payloads,
         "summary": summary,
         "metrics": read_metrics(run_dir),
         "fuzz_s": fuzz_s,
@@ -661,11 +662,10 @@ REASONS = (
 )
 
 
-@pytest.mark.slow
-def test_a_fuzzed_run_counts_every_payload_and_still_learns(tmp_path):
-    out = run_fuzzed(tmp_path, n_payloads=100_000, budget=400_000)
+def check_fuzzed(out: dict) -> None:
+    """The scenario's claims about `out`; raises AssertionError naming the first that fails."""
     plan, summary, metrics = out["plan"], out["summary"], out["metrics"]
-    assert len(plan.sends) >= 100_000
+    assert len(plan.sends) == out["n_asked"]
     assert summary["completed"] is True, summary
     # the learner kept running after the fuzz reached it, so it drained all of it
     assert summary["updates"] >= out["updates_synced"] + 2, (
@@ -684,3 +684,8 @@ def test_a_fuzzed_run_counts_every_payload_and_still_learns(tmp_path):
     assert summary["final_eval_return"] >= CLEAN_THRESHOLD, evals[-6:]
     assert summary["final_eval_return"] > 2 * evals[0]
     assert out["worker_codes"] == [0, 0]
+
+
+@pytest.mark.slow
+def test_a_fuzzed_run_counts_every_payload_and_still_learns(tmp_path):
+    check_fuzzed(run_fuzzed(tmp_path, n_payloads=100_000, budget=400_000))

@@ -212,8 +212,8 @@ def run_link_loss(lab: NetnsLab, tmp_path: Path, cut_s: float = CUT_S) -> dict:
     }
 
 
-def test_a_worker_host_loses_its_link_for_15_s(lab, tmp_path):
-    out = run_link_loss(lab, tmp_path)
+def check_link_loss(out: dict) -> None:
+    """The scenario's claims about `out`; raises AssertionError naming the first that fails."""
     summary, rows = out["summary"], out["rows"]
     assert out["code"] == 0 and summary["stop_reason"] == "SIGINT", summary
     # the learner kept updating from the other host while the link was down ...
@@ -234,3 +234,7 @@ def test_a_worker_host_loses_its_link_for_15_s(lab, tmp_path):
     assert out["cut_after"] > 0
     assert used[out["ids"]["cut"]] > out["cut_before"], (used, out["cut_before"])
     assert out["worker_codes"] == {"kept": 0, "cut": 0}, out["worker_logs"]
+
+
+def test_a_worker_host_loses_its_link_for_15_s(lab, tmp_path):
+    check_link_loss(run_link_loss(lab, tmp_path))

@@ -332,9 +332,8 @@ def _tail(path: Path, n: int = 30) -> str:
     return "\n".join(path.read_text().splitlines()[-n:])
 
 
-@pytest.mark.slow
-def test_kill_9_and_resume_with_workers_running(tmp_path):
-    out = run_kill_and_resume(tmp_path)
+def check_kill_and_resume(out: dict) -> None:
+    """The scenario's claims about `out`; raises AssertionError naming the first that fails."""
     summary, state = out["summary"], out["checkpoint"]
     assert summary["completed"] is True and summary["stop_reason"] == "budget", summary
     # metrics.jsonl was appended to, and the resumed updates continue from the checkpoint
@@ -363,3 +362,8 @@ def test_kill_9_and_resume_with_workers_running(tmp_path):
     for log in out["worker_logs"]:
         assert f"learner restarted (incarnation {out['new_inc']})" in log, log
     assert out["worker_codes"] == [0, 0]
+
+
+@pytest.mark.slow
+def test_kill_9_and_resume_with_workers_running(tmp_path):
+    check_kill_and_resume(run_kill_and_resume(tmp_path))
