@@ -57,7 +57,9 @@ log = logging.getLogger(__name__)
 
 DEFAULT_ENVS_PER_PROC = 16
 """Environments per worker process (the CLI's ``--envs-per-proc``). Chosen by measurement with
-``bench/worker_throughput.py``; see docs/performance.md."""
+``bench/worker_throughput.py`` (docs/performance.md): from 1 to 16 envs the per-step numpy work is
+amortised (0.58 → 0.86 of raw mj_step on Hopper-v5, 0.47 → 0.85 on HalfCheetah-v5); beyond 16
+nothing more is gained on Hopper, Walker2d and HalfCheetah, Ant-v5 gains ~3 % at 32."""
 
 MAX_PENDING_EVALS_PER_ENV = 4
 """Evaluation episodes that may wait for a free slot, per slot (the newest quota always fits)."""
