@@ -41,6 +41,7 @@ def work(
     zenoh_config: Annotated[Path | None, _opt("zenoh_config")] = None,
     seed: Annotated[int | None, _opt("seed")] = None,
     wait_s: Annotated[float, _opt("wait_s")] = _D.wait_s,
+    pause_after_s: Annotated[float, _opt("pause_after_s")] = _D.pause_after_s,
     log_level: Annotated[str, _opt("log_level")] = _D.log_level,
 ) -> None:
     """Run episodes for a dfd learner; one record per episode goes back to it."""
@@ -54,6 +55,7 @@ def work(
             zenoh_config=zenoh_config,
             seed=seed,
             wait_s=wait_s,
+            pause_after_s=pause_after_s,
             log_level=log_level,
         ).validate()
     except WorkerOptionError as exc:

@@ -28,6 +28,8 @@ class WorkerOptions:
     """Seed of the worker's random state (default: fresh entropy); process i uses seed + i."""
     wait_s: float = 0.0
     """Give up if no learner answers within this many seconds (0: keep waiting)."""
+    pause_after_s: float = 15.0
+    """Stop stepping after this many seconds without θ from the learner (it repeats θ every 2 s)."""
     log_level: str = "info"
     """Log level: debug, info, warning or error."""
 
@@ -42,6 +44,11 @@ class WorkerOptions:
             raise WorkerOptionError(f"--mode must be client or peer, not {self.mode!r}")
         if self.wait_s < 0:
             raise WorkerOptionError(f"--wait-s must be >= 0, got {self.wait_s}")
+        if not self.pause_after_s > 2.0:
+            raise WorkerOptionError(
+                f"--pause-after-s must be > 2 (the learner repeats θ every 2 s), "
+                f"got {self.pause_after_s}"
+            )
         if self.log_level.lower() not in ("debug", "info", "warning", "error"):
             raise WorkerOptionError("--log-level must be debug, info, warning or error")
         if self.zenoh_config is not None and not Path(self.zenoh_config).is_file():

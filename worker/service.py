@@ -153,8 +153,29 @@ def _work(
     last_obs = last_status = time.monotonic()
     busy_mark = (0.0, time.monotonic())
     try:
+        last_theta_t = time.monotonic()
+        paused = False
         while not stop.is_set():
             msg: ThetaMessage | None = t.take_theta()
+            if msg is not None:
+                last_theta_t = time.monotonic()
+            elif engine is not None and time.monotonic() - last_theta_t > opts.pause_after_s:
+                # The learner repeats θ every few seconds even without updates: this long a
+                # silence means it is gone or unreachable, and episodes now would reach no one.
+                if not paused:
+                    paused = True
+                    log.warning(
+                        "no θ from the learner for %.0f s: pausing until it is back",
+                        opts.pause_after_s,
+                    )
+                msg = t.fetch_theta(keys, timeout=1.0)
+                if msg is None:
+                    stop.wait(0.5)
+                    continue
+                last_theta_t = time.monotonic()
+            if paused and msg is not None:
+                paused = False
+                log.info("the learner is back (update %d): resuming", msg.update)
             if msg is None and engine is None:
                 msg = t.fetch_theta(keys, timeout=1.0)
                 if msg is None:

@@ -75,3 +75,65 @@ def test_worker_started_before_the_learner_joins_when_it_comes(tmp_path):
             terminate(proc)
     summary = read_summary(opts.resolved_run_dir)
     assert summary["completed"] and len(summary["results_by_worker"]) == 1
+
+
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process and its children so far (from /proc)."""
+    import os
+
+    fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+    ticks = sum(int(x) for x in fields[11:15])  # utime stime cutime cstime
+    return ticks / os.sysconf("SC_CLK_TCK")
+
+
+@pytest.mark.slow
+def test_worker_pauses_while_the_learner_is_gone_and_resumes_with_it(tmp_path):
+    port = free_port()
+    run_dir = tmp_path / "run"
+    learner_cmd = cli(
+        "dfd-learner",
+        "serve",
+        "--env",
+        "InvertedPendulum-v5",
+        "--run-dir",
+        str(run_dir),
+        "--run-id",
+        "test",
+        "--listen",
+        f"tcp/127.0.0.1:{port}",
+        "--noise-size",
+        "4194304",
+        "--total-timesteps",
+        "5e7",
+        "--policy",
+        "linear",
+        "--progress",
+        "log",
+    )
+    log = (tmp_path / "learner.log").open("w")
+    learner = subprocess.Popen(
+        learner_cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
+    )
+    worker = _worker(tmp_path, port, "--envs-per-proc", "2", "--pause-after-s", "3")
+    wlog = tmp_path / "worker.log"
+    try:
+        assert wait_for(lambda: " on run " in wlog.read_text(), timeout=60), wlog.read_text()
+        learner.send_signal(signal.SIGKILL)
+        learner.wait(timeout=10)
+        assert wait_for(lambda: "pausing until it is back" in wlog.read_text(), timeout=30)
+        before = _cpu_s(worker.pid)
+        time.sleep(3.0)
+        idle_cpu = _cpu_s(worker.pid) - before
+        assert idle_cpu < 1.0, f"a paused worker used {idle_cpu:.2f} CPU s in 3 s"
+        learner = subprocess.Popen(
+            [*learner_cmd, "--resume"], stdout=log, stderr=subprocess.STDOUT, start_new_session=True
+        )
+        assert wait_for(lambda: "resuming" in wlog.read_text(), timeout=60), wlog.read_text()
+        before = _cpu_s(worker.pid)
+        time.sleep(2.0)
+        assert _cpu_s(worker.pid) - before > 1.0, "the worker did not start stepping again"
+    finally:
+        for p in (learner, worker):
+            if p.poll() is None:
+                terminate(p)
+        log.close()
