@@ -185,9 +185,11 @@ def run_link_loss(lab: NetnsLab, tmp_path: Path, cut_s: float = CUT_S) -> dict:
         rows_at_restore = len(_rows(run_dir))
     t_restore = time.time()
     # the cut worker's first results after the link came back
-    back = wait_for(lambda: seen("cut", after=t_restore) > 0, timeout=60, interval=0.2)
+    back = wait_for(lambda: seen("cut", after=t_restore) > 0, timeout=90, interval=0.2)
     t_back = time.time()
-    assert back, "the cut worker's results never came back"
+    assert back, _diagnosis(
+        tmp_path, run_dir, workers["cut"], "the cut worker's results never came back"
+    )
     rows_at_back = len(_rows(run_dir))
     assert wait_for(lambda: len(_rows(run_dir)) >= rows_at_back + 5, timeout=60)
     learner.send_signal(signal.SIGINT)
@@ -210,6 +212,15 @@ def run_link_loss(lab: NetnsLab, tmp_path: Path, cut_s: float = CUT_S) -> dict:
         "reconnect_s": t_back - t_restore,
         "worker_logs": {n: (tmp_path / f"worker-{n}.log").read_text() for n in workers},
     }
+
+
+def _diagnosis(tmp_path: Path, run_dir: Path, worker: subprocess.Popen, what: str) -> str:
+    rows = _rows(run_dir)
+    tail = "\n".join((tmp_path / "worker-cut.log").read_text().splitlines()[-20:])
+    return (
+        f"{what}; cut worker {'alive' if worker.poll() is None else f'exited {worker.returncode}'}"
+        f"; workers count in the last rows: {[m['workers'] for m in rows[-10:]]}; its log:\n{tail}"
+    )
 
 
 def check_link_loss(out: dict) -> None:

@@ -261,8 +261,9 @@ def run_kill_and_resume(tmp_path: Path, budget: int = 400_000, replay_n: int = 2
         assert old_inc is not None, "the learner's config queryable never answered"
         ckpt = run_dir / "checkpoint.npz"
         assert wait_for(ckpt.exists, timeout=90), "no checkpoint was written"
-        first_ckpt = load_state(ckpt).update
-        assert wait_for(lambda: _last_update(run_dir) >= first_ckpt + 3, timeout=90)
+        # kill 3 updates past the newest checkpoint: the next one comes 5 updates after it
+        # (--checkpoint-every 5), so the dead learner's last updates will be made again
+        assert wait_for(lambda: _last_update(run_dir) >= load_state(ckpt).update + 3, timeout=90)
         procs[0].kill()  # SIGKILL: no exit path runs, no final checkpoint
         procs[0].wait(timeout=30)
         t_kill = time.monotonic()

@@ -225,9 +225,12 @@ def run_slow_learner(tmp_path: Path, stop_s: float = STOP_S, budget: int = 700_0
         conns_after = {w.pid: tcp_connections(w.pid, port) for w in workers}
         while learner.poll() is None:
             try:
-                rss.append(memory(learner.pid))
+                mem = memory(learner.pid)
             except (FileNotFoundError, ProcessLookupError):
                 break
+            if "VmRSS" not in mem:  # exiting: its memory is gone already
+                break
+            rss.append(mem)
             time.sleep(0.2)
         code = learner.wait(timeout=180)
         worker_codes = [w.wait(timeout=30) for w in workers]
