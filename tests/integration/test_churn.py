@@ -5,10 +5,10 @@ them and never waits for a particular worker (DFD's point is that no update wait
 episode). Here three worker processes run next to a learner process over TCP; 8 times during the
 run one of them, chosen at random, is killed with SIGKILL (no exit path runs, its episodes in
 flight are lost) and a new one is started in its place. The kills fall at random points of the
-timestep budget, so that all of them land inside the run on a machine of any speed (here they
-come 0.5 to 4 s apart). The run must complete its budget, the learner's `workers` count
-(liveliness tokens) must follow the kills and starts down and up, and the replacement workers'
-results must be used.
+timestep budget, at least 1 s apart, so that all of them land inside the run whatever the
+machine's speed (here they come 1 to 3 s apart). The run must complete its budget, the learner's
+`workers` count (liveliness tokens) must follow the kills and starts down and up, and the
+replacement workers' results must be used.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from tests.integration.helpers import cli, free_port, read_metrics, read_summary
 ENV = "InvertedPendulum-v5"
 NOISE_SIZE = 4_194_304
 RUN_ID = "churn"
-MIN_GAP_S = 0.5
+MIN_GAP_S = 1.0
 
 
 def _learner_cmd(run_dir: Path, port: int, budget: int) -> list[str]:
@@ -88,7 +88,7 @@ def _rows(run_dir: Path) -> list[dict]:
 
 
 def run_churn(
-    tmp_path: Path, kills: int = 8, budget: int = 500_000, workers: int = 3, seed: int = 0
+    tmp_path: Path, kills: int = 8, budget: int = 800_000, workers: int = 3, seed: int = 0
 ) -> dict:
     """The scenario; returns its figures (checked by the test, printed by bench/fault_matrix)."""
     rng = random.Random(seed)
