@@ -680,9 +680,12 @@ def check_fuzzed(out: dict) -> None:
     assert len(summary["results_by_worker"]) == 2
     assert not any(w.startswith("fuzz-") for w in summary["results_by_worker"])
     # and it learned like a clean run
+    # (the median of the last five evaluations: one evaluation of a policy that has reached 1000
+    # can fall to ~30 for a single update, and the last 5% of timesteps may hold only that one)
     evals = [m["eval_return"] for m in metrics if m.get("eval_return") is not None]
-    assert summary["final_eval_return"] >= CLEAN_THRESHOLD, evals[-6:]
-    assert summary["final_eval_return"] > 2 * evals[0]
+    assert summary["final_eval_return"] is not None
+    assert float(np.median(evals[-5:])) >= CLEAN_THRESHOLD, evals[-6:]
+    assert float(np.median(evals[-5:])) > 2 * evals[0]
     assert out["worker_codes"] == [0, 0]
 
 

@@ -14,6 +14,7 @@ reached 57–1000 (2.5× to 40× their first evaluation) within 6·10^4.
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from tests.integration.helpers import (
@@ -69,8 +70,11 @@ def test_learner_and_two_workers_train(tmp_path, method, budget, threshold):
     assert len(evals) >= 3, "evaluation episodes did not reach the learner"
     first = evals[0]
     assert summary["final_eval_return"] is not None
-    assert summary["final_eval_return"] >= threshold, (first, evals[-5:])
-    assert summary["final_eval_return"] > 2 * first
+    # the median of the last five evaluations, not only those of the last 5% of timesteps: with
+    # 1000-step episodes that tail may hold one evaluation, and a policy at 1000 can dip for one
+    recent = float(np.median(evals[-5:]))
+    assert recent >= threshold, (first, evals[-5:])
+    assert recent > 2 * first
     assert max(m["workers"] for m in metrics if "workers" in m) == 2
     if method == "dfd":
         assert any(m["delayed_fraction"] > 0 for m in metrics if "delayed_fraction" in m)
