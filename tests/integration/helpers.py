@@ -147,3 +147,43 @@ def _own_group(proc: subprocess.Popen) -> bool:
         return os.getpgid(proc.pid) == proc.pid
     except ProcessLookupError:
         return False
+
+
+# ---------------------------------------------------------------- fault scenarios (subprocesses)
+TRAIN_ARGS = (
+    "--policy", "linear", "--sigma", "0.1", "--batch-size", "20",
+    "--eval-every", "2", "--eval-episodes", "4", "--seed", "3",
+)  # fmt: skip
+"""The training setup of test_training.py's dfd case, for runs started as processes."""
+
+
+def learner_cmd(
+    run_dir: Path,
+    *,
+    listen: str,
+    budget: int | str,
+    run_id: str,
+    env: str = "InvertedPendulum-v5",
+    train: tuple[str, ...] = TRAIN_ARGS,
+    extra: tuple[str, ...] = (),
+) -> list[str]:
+    """`dfd-learner serve` for a scenario test: small noise table, plain log lines."""
+    return cli(
+        "dfd-learner", "serve", "--env", env, "--run-id", run_id, "--run-dir", str(run_dir),
+        "--listen", listen, "--noise-size", str(SMALL_NOISE), "--total-timesteps", str(budget),
+        *train, "--progress", "log", *extra,
+    )  # fmt: skip
+
+
+def worker_cmd(connect: str, run_id: str, envs: int = 2, seed: int | None = None) -> list[str]:
+    seed_args = ("--seed", str(seed)) if seed is not None else ()
+    return cli(
+        "dfd-worker", "--connect", connect, "--run-id", run_id, "--envs-per-proc", str(envs),
+        *seed_args, "--wait-s", "60",
+    )  # fmt: skip
+
+
+def spawn(cmd: list[str], log: Path) -> subprocess.Popen:
+    """Start a process whose output goes to `log` (never an unread pipe)."""
+    with log.open("a") as out:
+        return subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)

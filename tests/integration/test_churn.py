@@ -21,7 +21,15 @@ from pathlib import Path
 
 import pytest
 
-from tests.integration.helpers import cli, free_port, read_metrics, read_summary, wait_for
+from tests.integration.helpers import (
+    free_port,
+    learner_cmd,
+    read_metrics,
+    read_summary,
+    spawn,
+    wait_for,
+    worker_cmd,
+)
 
 ENV = "InvertedPendulum-v5"
 NOISE_SIZE = 4_194_304
@@ -30,55 +38,16 @@ MIN_GAP_S = 1.0
 
 
 def _learner_cmd(run_dir: Path, port: int, budget: int) -> list[str]:
-    return cli(
-        "dfd-learner",
-        "serve",
-        "--env",
-        ENV,
-        "--run-id",
-        RUN_ID,
-        "--run-dir",
-        str(run_dir),
-        "--listen",
-        f"tcp/127.0.0.1:{port}",
-        "--noise-size",
-        str(NOISE_SIZE),
-        "--total-timesteps",
-        str(budget),
-        "--policy",
-        "linear",
-        "--sigma",
-        "0.1",
-        "--batch-size",
-        "20",
-        "--eval-every",
-        "2",
-        "--eval-episodes",
-        "4",
-        "--seed",
-        "3",
-        "--progress",
-        "log",
+    return learner_cmd(
+        run_dir, listen=f"tcp/127.0.0.1:{port}", budget=budget, run_id=RUN_ID, env=ENV
     )
 
 
 def _worker_cmd(port: int) -> list[str]:
-    return cli(
-        "dfd-worker",
-        "--connect",
-        f"tcp/127.0.0.1:{port}",
-        "--run-id",
-        RUN_ID,
-        "--envs-per-proc",
-        "1",
-        "--wait-s",
-        "60",
-    )
+    return worker_cmd(f"tcp/127.0.0.1:{port}", RUN_ID, envs=1)
 
 
-def _spawn(cmd: list[str], log: Path) -> subprocess.Popen:
-    with log.open("a") as out:
-        return subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+_spawn = spawn
 
 
 def _rows(run_dir: Path) -> list[dict]:

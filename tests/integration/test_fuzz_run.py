@@ -44,7 +44,14 @@ from dfd.protocol.records import (
 from dfd.protocol.runconfig import RunConfig, decode_run_config
 from dfd.protocol.status import WorkerStatus, decode_status, encode_status
 from dfd.protocol.zenoh_config import build_config
-from tests.integration.helpers import cli, free_port, read_metrics, read_summary, wait_for
+from tests.integration.helpers import (
+    free_port,
+    learner_cmd,
+    read_metrics,
+    read_summary,
+    wait_for,
+    worker_cmd,
+)
 
 RUN_ID = "fuzz"
 ENV = "InvertedPendulum-v5"
@@ -476,41 +483,13 @@ def publish_all(session: zenoh.Session, sends: list[tuple[str, bytes]]) -> None:
 
 
 def _learner_cmd(run_dir: Path, port: int, budget: int) -> list[str]:
-    return cli(
-        "dfd-learner",
-        "serve",
-        "--env",
-        ENV,
-        "--run-id",
-        RUN_ID,
-        "--run-dir",
-        str(run_dir),
-        "--listen",
-        f"tcp/127.0.0.1:{port}",
-        "--noise-size",
-        str(NOISE_SIZE),
-        "--total-timesteps",
-        str(budget),
-        "--progress",
-        "log",
-        *TRAIN_ARGS,
+    return learner_cmd(
+        run_dir, listen=f"tcp/127.0.0.1:{port}", budget=budget, run_id=RUN_ID, env=ENV
     )
 
 
 def _worker_cmd(port: int, seed: int) -> list[str]:
-    return cli(
-        "dfd-worker",
-        "--connect",
-        f"tcp/127.0.0.1:{port}",
-        "--run-id",
-        RUN_ID,
-        "--envs-per-proc",
-        "2",
-        "--seed",
-        str(seed),
-        "--wait-s",
-        "60",
-    )
+    return worker_cmd(f"tcp/127.0.0.1:{port}", RUN_ID, envs=2, seed=seed)
 
 
 def run_fuzzed(tmp_path: Path, n_payloads: int, budget: int, seed: int = 0) -> dict:

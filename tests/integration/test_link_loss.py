@@ -25,7 +25,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.integration.helpers import read_metrics, read_summary, wait_for
+from tests.integration.helpers import learner_cmd, read_metrics, read_summary, wait_for, worker_cmd
 from tests.netns import Host, NetnsLab, netns_unavailable_reason
 
 pytestmark = [pytest.mark.netns, pytest.mark.slow]
@@ -82,54 +82,11 @@ def lab() -> Iterator[NetnsLab]:
 
 
 def _learner_cmd(run_dir: Path, listen: str) -> list[str]:
-    return [
-        sys.executable,
-        "-m",
-        "dfd.learner",
-        "serve",
-        "--env",
-        ENV,
-        "--run-id",
-        RUN_ID,
-        "--run-dir",
-        str(run_dir),
-        "--listen",
-        listen,
-        "--noise-size",
-        str(NOISE_SIZE),
-        "--total-timesteps",
-        "1e9",
-        "--policy",
-        "linear",
-        "--sigma",
-        "0.1",
-        "--batch-size",
-        "20",
-        "--eval-every",
-        "2",
-        "--eval-episodes",
-        "4",
-        "--seed",
-        "3",
-        "--progress",
-        "log",
-    ]
+    return learner_cmd(run_dir, listen=listen, budget="1e9", run_id=RUN_ID, env=ENV)
 
 
 def _worker_cmd(connect: str) -> list[str]:
-    return [
-        sys.executable,
-        "-m",
-        "dfd.worker",
-        "--connect",
-        connect,
-        "--run-id",
-        RUN_ID,
-        "--envs-per-proc",
-        "2",
-        "--wait-s",
-        "60",
-    ]
+    return worker_cmd(connect, RUN_ID, envs=2)
 
 
 def _read_lines(path: Path) -> list[dict]:

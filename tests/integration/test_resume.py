@@ -41,7 +41,15 @@ from dfd.protocol.keys import Keys, parse_results_key_worker
 from dfd.protocol.records import Result, decode_results, encode_results, signed_seed
 from dfd.protocol.runconfig import decode_run_config
 from dfd.protocol.zenoh_config import build_config
-from tests.integration.helpers import cli, free_port, read_metrics, read_summary, wait_for
+from tests.integration.helpers import (
+    free_port,
+    learner_cmd,
+    read_metrics,
+    read_summary,
+    spawn,
+    wait_for,
+    worker_cmd,
+)
 
 ENV = "InvertedPendulum-v5"
 OBS_DIM, ACT_DIM, MAX_EPISODE_STEPS = 4, 1, 1000
@@ -174,60 +182,21 @@ def _open(config: zenoh.Config, timeout: float) -> zenoh.Session:
 
 
 def _learner_cmd(run_dir: Path, port: int, budget: int, *extra: str) -> list[str]:
-    return cli(
-        "dfd-learner",
-        "serve",
-        "--env",
-        ENV,
-        "--run-id",
-        RUN_ID,
-        "--run-dir",
-        str(run_dir),
-        "--listen",
-        f"tcp/127.0.0.1:{port}",
-        "--noise-size",
-        str(NOISE_SIZE),
-        "--total-timesteps",
-        str(budget),
-        "--policy",
-        "linear",
-        "--sigma",
-        "0.1",
-        "--batch-size",
-        "20",
-        "--eval-every",
-        "2",
-        "--eval-episodes",
-        "4",
-        "--seed",
-        "3",
-        "--checkpoint-every",
-        "5",
-        "--progress",
-        "log",
-        *extra,
+    return learner_cmd(
+        run_dir,
+        listen=f"tcp/127.0.0.1:{port}",
+        budget=budget,
+        run_id=RUN_ID,
+        env=ENV,
+        extra=("--checkpoint-every", "5", *extra),
     )
 
 
 def _worker_cmd(port: int, seed: int) -> list[str]:
-    return cli(
-        "dfd-worker",
-        "--connect",
-        f"tcp/127.0.0.1:{port}",
-        "--run-id",
-        RUN_ID,
-        "--envs-per-proc",
-        "2",
-        "--seed",
-        str(seed),
-        "--wait-s",
-        "60",
-    )
+    return worker_cmd(f"tcp/127.0.0.1:{port}", RUN_ID, envs=2, seed=seed)
 
 
-def _spawn(cmd: list[str], log: Path) -> subprocess.Popen:
-    with log.open("a") as out:
-        return subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+_spawn = spawn
 
 
 def _rows(run_dir: Path) -> list[dict]:

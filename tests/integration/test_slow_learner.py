@@ -22,7 +22,6 @@ from __future__ import annotations
 import os
 import signal
 import socket
-import subprocess
 import threading
 import time
 from contextlib import ExitStack
@@ -32,7 +31,16 @@ import pytest
 
 from dfd.protocol.keys import Keys
 from dfd.worker.transport import open_worker_transport
-from tests.integration.helpers import cli, free_port, read_metrics, read_summary, wait_for
+from tests.integration.helpers import (
+    TRAIN_ARGS,
+    free_port,
+    learner_cmd,
+    read_metrics,
+    read_summary,
+    spawn,
+    wait_for,
+    worker_cmd,
+)
 
 ENV = "InvertedPendulum-v5"
 NOISE_SIZE = 4_194_304
@@ -44,56 +52,17 @@ a few MB of results, and the inbox and the batcher's pending queue are bounded."
 
 
 def _learner_cmd(run_dir: Path, port: int, budget: int, *policy: str) -> list[str]:
-    return cli(
-        "dfd-learner",
-        "serve",
-        "--env",
-        ENV,
-        "--run-id",
-        RUN_ID,
-        "--run-dir",
-        str(run_dir),
-        "--listen",
-        f"tcp/127.0.0.1:{port}",
-        "--noise-size",
-        str(NOISE_SIZE),
-        "--total-timesteps",
-        str(budget),
-        *(policy or ("--policy", "linear")),
-        "--sigma",
-        "0.1",
-        "--batch-size",
-        "20",
-        "--eval-every",
-        "2",
-        "--eval-episodes",
-        "4",
-        "--seed",
-        "3",
-        "--progress",
-        "log",
+    train = (*(policy or ("--policy", "linear")), *TRAIN_ARGS[2:])
+    return learner_cmd(
+        run_dir, listen=f"tcp/127.0.0.1:{port}", budget=budget, run_id=RUN_ID, env=ENV, train=train
     )
 
 
 def _worker_cmd(port: int, seed: int) -> list[str]:
-    return cli(
-        "dfd-worker",
-        "--connect",
-        f"tcp/127.0.0.1:{port}",
-        "--run-id",
-        RUN_ID,
-        "--envs-per-proc",
-        "2",
-        "--seed",
-        str(seed),
-        "--wait-s",
-        "60",
-    )
+    return worker_cmd(f"tcp/127.0.0.1:{port}", RUN_ID, envs=2, seed=seed)
 
 
-def _spawn(cmd: list[str], log: Path) -> subprocess.Popen:
-    with log.open("a") as out:
-        return subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+_spawn = spawn
 
 
 def _rows(run_dir: Path) -> list[dict]:
