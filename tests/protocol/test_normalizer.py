@@ -20,6 +20,7 @@ from dfd.protocol.normalizer import (
     max_obs_delta_bytes,
     normalize,
 )
+from tests.protocol.fuzz import mutate
 
 DIM = 3
 values = st.floats(-1e3, 1e3, allow_nan=False, width=64)
@@ -232,17 +233,7 @@ def mutated(draw: st.DrawFn) -> tuple[bytes, int]:
     s = RunningStat(dim)
     s.push_batch(x)
     data = bytearray(encode_obs_delta(s))
-    op = draw(st.sampled_from(["flip", "truncate", "extend", "set"]))
-    if op == "flip":
-        for _ in range(draw(st.integers(1, 3))):
-            i = draw(st.integers(0, len(data) - 1))
-            data[i] ^= 1 << draw(st.integers(0, 7))
-    elif op == "truncate":
-        del data[draw(st.integers(0, len(data) - 1)) :]
-    elif op == "extend":
-        data += draw(st.binary(min_size=1, max_size=16))
-    else:
-        data[draw(st.integers(0, len(data) - 1))] = draw(st.integers(0, 255))
+    data = mutate(draw, bytes(data))
     return bytes(data), draw(st.sampled_from([dim, dim + 1]))
 
 

@@ -24,6 +24,7 @@ from dfd.protocol.records import (
     signed_seed,
     split_seed,
 )
+from tests.protocol.fuzz import mutate
 
 rewards = st.floats(allow_nan=False, allow_infinity=False) | st.integers(-(2**53), 2**53)
 seeds = st.none() | st.integers(INT64_MIN, INT64_MAX)
@@ -242,18 +243,7 @@ def test_arbitrary_4_array_bodies_only_protocol_error(data: bytes) -> None:
 def mutated(draw: st.DrawFn) -> bytes:
     rs = draw(st.lists(results, min_size=1, max_size=4))
     data = bytearray(encode_results(rs) if draw(st.booleans()) else encode_result(rs[0]))
-    op = draw(st.sampled_from(["flip", "truncate", "extend", "set"]))
-    if op == "flip":
-        for _ in range(draw(st.integers(1, 3))):
-            i = draw(st.integers(0, len(data) - 1))
-            data[i] ^= 1 << draw(st.integers(0, 7))
-    elif op == "truncate":
-        del data[draw(st.integers(0, len(data) - 1)) :]
-    elif op == "extend":
-        data += draw(st.binary(min_size=1, max_size=16))
-    else:
-        data[draw(st.integers(0, len(data) - 1))] = draw(st.integers(0, 255))
-    return bytes(data)
+    return mutate(draw, bytes(data))
 
 
 @settings(max_examples=600, deadline=None)

@@ -18,6 +18,7 @@ from dfd.protocol.runconfig import (
     decode_run_config,
     encode_run_config,
 )
+from tests.protocol.fuzz import mutate
 
 PAPER = RunConfig(
     run_id="hopper-124",
@@ -218,18 +219,7 @@ BASES = [
 def mutated(draw: st.DrawFn) -> bytes:
     # Structure comes from the byte operations; random configs are covered by the round trip.
     data = bytearray(draw(st.sampled_from(BASES)))
-    op = draw(st.sampled_from(["flip", "truncate", "extend", "set"]))
-    if op == "flip":
-        for _ in range(draw(st.integers(1, 3))):
-            i = draw(st.integers(0, len(data) - 1))
-            data[i] ^= 1 << draw(st.integers(0, 7))
-    elif op == "truncate":
-        del data[draw(st.integers(0, len(data) - 1)) :]
-    elif op == "extend":
-        data += draw(st.binary(min_size=1, max_size=16))
-    else:
-        data[draw(st.integers(0, len(data) - 1))] = draw(st.integers(0, 255))
-    return bytes(data)
+    return mutate(draw, bytes(data))
 
 
 @settings(max_examples=1000, deadline=None)
