@@ -2,13 +2,17 @@
 
 The worker's cost is simulator time (paper §3.2: workers evaluate R(α) continually), so a step of
 K environments should cost K simulator steps and little else. For Hopper-v5, Walker2d-v5,
-HalfCheetah-v5 and Ant-v5 the step below calls ``mujoco.mj_step(model, data, nstep=frame_skip)``
-on each copy and computes the observation, reward and termination for all K copies at once with
-numpy, writing into preallocated buffers; the formulas, their operation order and their dtypes are
-those of gymnasium's own ``step`` for those classes, so observations and rewards are bit for bit the
-ones ``gym.make(env_id).step`` returns. Resets do what gymnasium's ``reset`` does (the same seeding,
-the same reset noise drawn from the env's own ``np_random``, the same initial observation), and the
-time limit is gymnasium's ``TimeLimit``: ``truncated`` once ``max_episode_steps`` steps have run.
+HalfCheetah-v5 and Ant-v5 the K copies are K rows of MuJoCo integration state (everything
+``mj_step`` reads), stepped through one MjData with ``mj_step(nstep=frame_skip)`` each: by
+``mujoco.batch`` in one C call where MuJoCo has it, by a Python loop otherwise (and for Ant, whose
+observation needs gymnasium's ``mj_rnePostConstraint`` after each step). One MjData for all copies
+keeps the simulation's working set in the cache. The observation, reward and termination of all K
+copies are computed at once with numpy from views of the rows, into preallocated buffers; the
+formulas, their operation order and their dtypes are those of gymnasium's own ``step`` for those
+classes, so observations and rewards are bit for bit the ones ``gym.make(env_id).step`` returns.
+Resets do what gymnasium's ``reset`` does (the same seeding, the same reset noise drawn from each
+copy's own ``np_random``, the same initial observation), and the time limit is gymnasium's
+``TimeLimit``: ``truncated`` once ``max_episode_steps`` steps have run.
 Any other environment with Box spaces is stepped through its unwrapped gymnasium env (the generic
 path), with the same time limit. tests/worker/test_fastenv.py holds both paths to the plain
 ``gym.make`` loop, bit for bit, across terminations, truncations and resets.
@@ -49,7 +53,9 @@ class VecEnv:
     fast: bool = False
     """True when the MuJoCo fast path steps this env."""
 
-    def __init__(self, envs: list[gym.Env], max_episode_steps: int | None) -> None:
+    def __init__(
+        self, envs: list[gym.Env], max_episode_steps: int | None, num_envs: int | None = None
+    ) -> None:
         env0 = envs[0]
         obs_space, act_space = env0.observation_space, env0.action_space
         if not isinstance(obs_space, gym.spaces.Box) or not isinstance(act_space, gym.spaces.Box):
@@ -65,7 +71,7 @@ class VecEnv:
         if max_episode_steps is not None and max_episode_steps < 1:
             raise ValueError(f"max_episode_steps must be >= 1 or None, got {max_episode_steps}")
         self._wrapped = envs
-        self.num_envs = K = len(envs)
+        self.num_envs = K = len(envs) if num_envs is None else int(num_envs)
         self.obs_dim = int(obs_space.shape[0])
         self.act_dim = int(act_space.shape[0])
         self.obs_dtype = np.dtype(obs_space.dtype)
@@ -155,63 +161,151 @@ def _strip_inert(env: gym.Env) -> gym.Env:
     return inner
 
 
-class _Gather:
-    """Rows of a (K, width) float64 buffer filled from each copy's views by one np.concatenate."""
+def _state_offset(model: mujoco.MjModel, component: mujoco.mjtState) -> int:
+    """Where ``component`` starts in an mjSTATE_INTEGRATION row (components are in bit order)."""
+    below = _INTEGRATION & (int(component) - 1)
+    return int(mujoco.mj_stateSize(model, below))
 
-    def __init__(self, views: list[list[np.ndarray]], out: np.ndarray | None = None) -> None:
-        flat = [[v.reshape(-1) for v in row] for row in views]  # contiguous views, no copies
-        width = sum(v.size for v in flat[0])
-        self.rows = np.zeros((len(views), width), np.float64) if out is None else out
-        if self.rows.shape != (len(views), width) or not self.rows.flags.c_contiguous:
-            raise ValueError("gather buffer must be C-contiguous (K, width)")
-        self._flat = self.rows.reshape(-1)
-        self._per_copy = flat
-        self._all = [v for row in flat for v in row]
 
-    def all(self) -> None:
-        np.concatenate(self._all, out=self._flat)
+class _Sims:
+    """K simulations of one MjModel, each one row of a (K, nstate) mjSTATE_INTEGRATION array.
 
-    def one(self, k: int) -> None:
-        np.concatenate(self._per_copy[k], out=self.rows[k])
+    The row is everything ``mj_step`` reads of an MjData (time, qpos, qvel, act, warmstart,
+    controls, applied forces, ...), so stepping row k through any MjData is stepping copy k's own
+    MjData, bit for bit. ``qpos``, ``qvel`` and ``ctrl`` are (K, ·) views of the rows; in a row qpos
+    is followed by qvel, so ``state[:, qpos_at : qpos_at + nq + nv]`` is the state vector.
+    """
+
+    def __init__(self, model: mujoco.MjModel, num: int) -> None:
+        self.model = model
+        self.state = self._make_state(num, int(mujoco.mj_stateSize(model, _INTEGRATION)))
+        self.qpos_at = _state_offset(model, mujoco.mjtState.mjSTATE_QPOS)
+        nq, nv, nu = int(model.nq), int(model.nv), int(model.nu)
+        if _state_offset(model, mujoco.mjtState.mjSTATE_QVEL) != self.qpos_at + nq:
+            raise RuntimeError("this MuJoCo's state rows do not hold qvel right after qpos")
+        ctrl_at = _state_offset(model, mujoco.mjtState.mjSTATE_CTRL)
+        self.qpos = self.state[:, self.qpos_at : self.qpos_at + nq]
+        self.qvel = self.state[:, self.qpos_at + nq : self.qpos_at + nq + nv]
+        self.ctrl = self.state[:, ctrl_at : ctrl_at + nu]
+
+    def _make_state(self, num: int, nstate: int) -> np.ndarray:
+        return np.zeros((num, nstate), np.float64)
+
+    def step(self, nstep: int) -> None:
+        raise NotImplementedError
+
+
+class _BatchSims(_Sims):
+    """MuJoCo's own batch (``mujoco.batch.Batch``, one thread): one C call steps all K rows.
+
+    Each row is loaded into one shared MjData, stepped and saved back, so the simulation's working
+    set stays hot in the cache however many copies there are, and no Python runs per copy.
+    """
+
+    def __init__(self, model: mujoco.MjModel, num: int) -> None:
+        from mujoco.batch import Batch
+
+        self._batch = Batch(model, nsim=num, nthread=1)
+        super().__init__(model, num)
+
+    def _make_state(self, num: int, nstate: int) -> np.ndarray:
+        state = self._batch.state
+        if state.shape != (num, nstate) or state.dtype != np.float64:
+            raise RuntimeError(f"mujoco.batch gave {state.dtype} {state.shape} state rows")
+        return state
+
+    def step(self, nstep: int) -> None:
+        self._batch.step(nstep=nstep)
+
+
+class _SwapSims(_Sims):
+    """The same in Python: one MjData, each row set into it, stepped and read back in turn.
+
+    Also runs ``mj_rnePostConstraint`` after each copy's step when ``rne`` (gymnasium does, and Ant
+    reads the contact forces it computes), and copies the MjData fields ``outputs`` names into
+    (K, size) buffers (``out[name]``) after each copy's step.
+    """
+
+    def __init__(
+        self, model: mujoco.MjModel, num: int, *, rne: bool = False, outputs: tuple[str, ...] = ()
+    ) -> None:
+        super().__init__(model, num)
+        self.data = mujoco.MjData(model)
+        self._rne = rne
+        self._rows = list(self.state)  # row views, so the loop indexes nothing
+        self.out: dict[str, np.ndarray] = {}
+        # per copy: (destination row memoryview, source memoryview) pairs; a buffer copy between
+        # memoryviews costs a fraction of a numpy assignment
+        self._copies: list[list[tuple[memoryview, memoryview]]] = [[] for _ in range(num)]
+        for name in outputs:
+            src = getattr(self.data, name).reshape(-1)  # a view: MjData's memory never moves
+            buf = np.zeros((num, src.size), np.float64)
+            self.out[name] = buf
+            for k in range(num):
+                self._copies[k].append((memoryview(buf[k]), memoryview(src)))
+
+    def step(self, nstep: int) -> None:
+        m, d, spec = self.model, self.data, _INTEGRATION
+        set_state, get_state, step = mujoco.mj_setState, mujoco.mj_getState, mujoco.mj_step
+        rne = mujoco.mj_rnePostConstraint if self._rne else None
+        for row, copies in zip(self._rows, self._copies, strict=True):
+            set_state(m, d, row, spec)
+            step(m, d, nstep)
+            if rne is not None:
+                rne(m, d)
+            get_state(m, d, row, spec)
+            for dst, src in copies:
+                dst[:] = src
+
+    def kinematics(self, k: int) -> None:
+        """Positions of copy k's bodies (``mj_kinematics``) into ``out``, as after a reset."""
+        mujoco.mj_setState(self.model, self.data, self._rows[k], _INTEGRATION)
+        mujoco.mj_kinematics(self.model, self.data)
+        for dst, src in self._copies[k]:
+            dst[:] = src
+
+
+def _batch_available() -> bool:
+    try:
+        from mujoco.batch import Batch  # noqa: F401
+    except ImportError:
+        return False
+    return True
 
 
 class _MujocoVecEnv(VecEnv):
     """Common part of the MuJoCo fast paths.
 
-    Per copy and step: the control and one ``mj_step(nstep=frame_skip)`` call (plus, for Ant,
-    ``mj_rnePostConstraint``). Then a few ``np.concatenate`` calls (:class:`_Gather`) copy the
-    fields the env reads from every copy into contiguous (K, ·) buffers, laid out so that the
-    observation, reward and health are computed for all copies at once on contiguous arrays.
+    The K copies are K rows of integration state (:class:`_Sims`), stepped with one MjModel: per
+    step the actions are written into the rows' controls and every row gets
+    ``mj_step(nstep=frame_skip)`` (through ``mujoco.batch`` when MuJoCo has it, else
+    :class:`_SwapSims`). The observation, reward and health of all copies are then computed at
+    once from (K, ·) views of the rows. Only one gymnasium env is made: its attributes give the
+    model and the env's parameters, and each copy has its own ``np_random``, seeded as
+    ``Env.reset(seed=...)`` seeds it.
     """
 
     fast = True
+    backend = "batch"
 
-    def __init__(self, envs: list[gym.Env], max_episode_steps: int | None) -> None:
-        super().__init__(envs, max_episode_steps)
-        self._envs = [env.unwrapped for env in envs]
-        u = self._envs[0]
-        m = u.model
+    def __init__(
+        self, env: gym.Env, num_envs: int, max_episode_steps: int | None, backend: str | None
+    ) -> None:
+        super().__init__([env], max_episode_steps, num_envs)
+        u = env.unwrapped
+        self._u = u
+        m = self._model = u.model
         self._frame_skip = int(u.frame_skip)
         self._dt = u.dt
         self._nq, self._nv = int(m.nq), int(m.nv)
-        for e in self._envs[1:]:
-            if (e.model.nq, e.model.nv, e.model.nbody, e.model.nbuffer) != (
-                m.nq, m.nv, m.nbody, m.nbuffer
-            ):  # fmt: skip
-                raise ValueError("the env copies compiled different MuJoCo models")
-        # the copies compile the same model; stepping every copy with the first one keeps one
-        # model, not K, in the cache
-        self._model = m
-        self._datas = [e.data for e in self._envs]
-        # controls go in through memoryviews of each MjData's ctrl (its memory never moves): a
-        # buffer copy from a float64 row costs a quarter of a numpy item assignment
         K = self.num_envs
-        self._act64 = np.zeros((K, int(m.nu)), np.float64)
-        self._act64_rows = [memoryview(row) for row in self._act64]
-        self._ctrls = [memoryview(d.ctrl) for d in self._datas]
-        self._gathers: list[_Gather] = []  # filled by the subclass
-        # x position of the main body, before and after the step
-        self._x = self._gather([[self._x_view(d)] for d in self._datas]).rows[:, 0]
+        self._sims = self._make_sims(m, K, backend)
+        self.backend = "batch" if isinstance(self._sims, _BatchSims) else "swap"
+        self._rngs: list[np.random.Generator | None] = [None] * K
+        s = self._sims.state
+        q0 = self._sims.qpos_at
+        self._state_vec = s[:, q0 : q0 + self._nq + self._nv]  # qpos, qvel
+        self._x = self._x_view()
         self._x_prev = np.zeros(K, np.float64)
         self._ctrl_cost = np.zeros(K, np.float32)
         self._ctrl_sq = np.zeros((K, self.act_dim), np.float32)
@@ -224,57 +318,55 @@ class _MujocoVecEnv(VecEnv):
         # the integration state mj_resetData leaves (time 0, zero controls, forces, warmstart)
         fresh = mujoco.MjData(m)
         mujoco.mj_resetData(m, fresh)
-        self._reset_state = np.zeros(mujoco.mj_stateSize(m, _INTEGRATION), np.float64)
+        self._reset_state = np.zeros(s.shape[1], np.float64)
         mujoco.mj_getState(m, fresh, self._reset_state, _INTEGRATION)
+        s[:] = self._reset_state
 
-    def _gather(self, views: list[list[np.ndarray]], out: np.ndarray | None = None) -> _Gather:
-        g = _Gather(views, out)
-        self._gathers.append(g)
-        return g
+    def _make_sims(self, model: mujoco.MjModel, num: int, backend: str | None) -> _Sims:
+        if backend == "swap" or (backend is None and not _batch_available()):
+            return _SwapSims(model, num)
+        if backend not in (None, "batch"):
+            raise ValueError(f"backend must be 'batch', 'swap' or None, got {backend!r}")
+        return _BatchSims(model, num)
 
-    def _x_view(self, data: mujoco.MjData) -> np.ndarray:
-        """The x coordinate the forward reward differentiates: qpos[0] (Ant: the main body's)."""
-        return data.qpos[0:1]
+    def _x_view(self) -> np.ndarray:
+        """(K,) the x coordinate the forward reward differentiates: qpos[0] (Ant: the torso's)."""
+        return self._sims.qpos[:, 0]
 
     def _reset(self, k: int, seed: int | None) -> np.ndarray:
         # MujocoEnv.reset, step by step: seed np_random; mj_resetData; reset_model: qpos and
         # qvel noise (drawn in that order from np_random), set_state (qpos, qvel, mj_forward),
-        # _get_obs. mj_resetData clears all of mjData (half a megabyte, slow once the cache is
-        # cold); restoring the integration state it leaves is equivalent, as mj_forward and
-        # mj_step read nothing else. The observation is computed here from the gathered state,
-        # as _get_obs computes it (Ant: cfrc_ext too, which mj_resetData zeroes and mj_forward
-        # does not compute).
-        u, d = self._envs[k], self._datas[k]
-        if seed is not None:
-            gym.Env.reset(u, seed=seed)
-        mujoco.mj_setState(self._model, d, self._reset_state, _INTEGRATION)
-        rng, scale = u.np_random, self._noise_scale
-        d.qpos[:] = self._init_qpos + rng.uniform(low=-scale, high=scale, size=self._nq)
-        d.qvel[:] = self._init_qvel + self._qvel_noise(rng, scale)
-        mujoco.mj_forward(self._model, d)
-        for g in self._gathers:
-            g.one(k)
+        # _get_obs. The integration state mj_resetData leaves is copied into the row instead:
+        # it is all mj_step reads. mj_forward only computes derived quantities, which nothing
+        # reads before the next mj_step recomputes them (Ant: the torso position, see there).
+        if seed is not None or self._rngs[k] is None:
+            self._rngs[k] = gym.utils.seeding.np_random(seed)[0]
+        rng, scale = self._rngs[k], self._noise_scale
+        sims = self._sims
+        sims.state[k] = self._reset_state
+        sims.qpos[k] = self._init_qpos + rng.uniform(low=-scale, high=scale, size=self._nq)
+        sims.qvel[k] = self._init_qvel + self._qvel_noise(rng, scale)
         self._write_obs(slice(k, k + 1))
         return self.obs[k]
+
+    def close(self) -> None:
+        super().close()
+        self._sims = None  # type: ignore[assignment]
 
     def _qvel_noise(self, rng: np.random.Generator, scale: float) -> np.ndarray:
         """reset_model's qvel noise: uniform in ±scale (HalfCheetah and Ant: scale · N(0, 1))."""
         return rng.uniform(low=-scale, high=scale, size=self._nv)
 
     def _write_obs(self, rows: slice) -> None:
-        """The observation of copies ``rows`` from their gathered fields, into ``obs``."""
+        """The observation of copies ``rows`` from their state rows, into ``obs``."""
         raise NotImplementedError
 
     def _step_sims(self, actions: np.ndarray) -> None:
-        # gymnasium also calls mj_rnePostConstraint here; it only fills cacc/cfrc_int/cfrc_ext,
-        # which Hopper, Walker2d and HalfCheetah never read (nor does the next mj_step)
-        step, m, fs = mujoco.mj_step, self._model, self._frame_skip
-        np.copyto(self._act64, actions)  # data.ctrl[:] = action converts to float64 the same way
-        for ctrl, a, d in zip(self._ctrls, self._act64_rows, self._datas, strict=True):
-            ctrl[:] = a
-            step(m, d, fs)
-        for g in self._gathers:
-            g.all()
+        # data.ctrl[:] = action converts float32 to float64 the same way; gymnasium also calls
+        # mj_rnePostConstraint after mj_step, which only fills cacc/cfrc_int/cfrc_ext: Hopper,
+        # Walker2d and HalfCheetah never read them (nor does the next mj_step)
+        np.copyto(self._sims.ctrl, actions)
+        self._sims.step(self._frame_skip)
 
     def _forward_velocity(self) -> np.ndarray:
         """reward = (x_after - x_before) / dt, scaled by the forward weight, into ``reward``."""
@@ -309,18 +401,18 @@ class _MujocoVecEnv(VecEnv):
 class _PlanarVecEnv(_MujocoVecEnv):
     """Hopper-v5, Walker2d-v5: forward velocity + healthy bonus − control cost; unhealthy ends."""
 
-    def __init__(self, envs: list[gym.Env], max_episode_steps: int | None) -> None:
-        super().__init__(envs, max_episode_steps)
-        u = self._envs[0]
+    def __init__(self, *args: Any) -> None:
+        super().__init__(*args)
+        u = self._u
         nq, nv = self._nq, self._nv
         self._fw = float(u._forward_reward_weight)
         self._cw = float(u._ctrl_cost_weight)
         self._hr = float(u._healthy_reward)
         self._term_unhealthy = bool(u._terminate_when_unhealthy)
         p0 = 1 if u._exclude_current_positions_from_observation else 0
-        # rows [qpos[p0:], qvel]: the observation before qvel is clipped to ±10, which is done
-        # with per-column bounds (±inf on positions: max(x, -inf) == x for every x, NaN too)
-        self._s = self._gather([[d.qpos[p0:], d.qvel] for d in self._datas]).rows
+        # [qpos[p0:], qvel]: the observation before qvel is clipped to ±10, which is done with
+        # per-column bounds (±inf on positions: max(x, -inf) == x for every x, NaN too)
+        self._s = self._state_vec[:, p0:]
         n_pos = nq - p0
         self._obs_lo = np.array([-np.inf] * n_pos + [-10.0] * nv)
         self._obs_hi = np.array([np.inf] * n_pos + [10.0] * nv)
@@ -336,8 +428,7 @@ class _PlanarVecEnv(_MujocoVecEnv):
             lo[1], hi[1] = max(lo[1], float(min_s)), min(hi[1], float(max_s))
             lo += [float(min_s)] * (nq + nv - 3)
             hi += [float(max_s)] * (nq + nv - 3)
-        z_col = 1 - p0  # qpos[1] in the gathered rows
-        self._health = self._s[:, z_col : z_col + len(lo)]
+        self._health = self._state_vec[:, 1 : 1 + len(lo)]  # from qpos[1] (z)
         self._h_lo = np.array(lo, np.float64)
         self._h_hi = np.array(hi, np.float64)
         K = self.num_envs
@@ -378,37 +469,44 @@ class _Walker2dVecEnv(_PlanarVecEnv):
 class _HalfCheetahVecEnv(_MujocoVecEnv):
     """HalfCheetah-v5: forward velocity − control cost; never terminates."""
 
-    def __init__(self, envs: list[gym.Env], max_episode_steps: int | None) -> None:
-        super().__init__(envs, max_episode_steps)
-        u = self._envs[0]
+    def __init__(self, *args: Any) -> None:
+        super().__init__(*args)
+        u = self._u
         self._fw = float(u._forward_reward_weight)
         self._cw = float(u._ctrl_cost_weight)
         p0 = 1 if u._exclude_current_positions_from_observation else 0
-        # the observation [qpos[p0:], qvel] is gathered straight into obs
-        self._gather([[d.qpos[p0:], d.qvel] for d in self._datas], out=self.obs)
+        self._s = self._state_vec[:, p0:]  # the observation [qpos[p0:], qvel]
 
     def _step(self, actions: np.ndarray) -> bool:
         np.copyto(self._x_prev, self._x)
         self._step_sims(actions)
+        np.copyto(self.obs, self._s, casting="same_kind")
         # reward = fw * ((x_after - x_before) / dt) - cw * sum(a^2)
         r = self._forward_velocity()
         np.subtract(r, self._control_cost(actions, self._cw), out=r)
         return False  # never terminates
 
     def _write_obs(self, rows: slice) -> None:
-        pass  # gathered into obs
+        np.copyto(self.obs[rows], self._s[rows], casting="same_kind")
 
     def _qvel_noise(self, rng: np.random.Generator, scale: float) -> np.ndarray:
         return scale * rng.standard_normal(self._nv)
 
 
 class _AntVecEnv(_MujocoVecEnv):
-    """Ant-v5: main-body forward velocity + healthy bonus − control and contact costs."""
+    """Ant-v5: main-body forward velocity + healthy bonus − control and contact costs.
 
-    def __init__(self, envs: list[gym.Env], max_episode_steps: int | None) -> None:
-        u = envs[0].unwrapped
+    Its observation and reward read the contact forces ``cfrc_ext`` that gymnasium's
+    ``mj_rnePostConstraint`` computes after each step, and the torso's ``xpos`` before and after
+    it; ``mujoco.batch`` does not run that function, so Ant is stepped by :class:`_SwapSims`.
+    """
+
+    backend = "swap"
+
+    def __init__(self, *args: Any) -> None:
+        u = args[0].unwrapped
         self._body = u.data.body(u._main_body).id
-        super().__init__(envs, max_episode_steps)
+        super().__init__(*args)
         K, nq, nv = self.num_envs, self._nq, self._nv
         self._fw = float(u._forward_reward_weight)
         self._cw = float(u._ctrl_cost_weight)
@@ -417,52 +515,44 @@ class _AntVecEnv(_MujocoVecEnv):
         self._term_unhealthy = bool(u._terminate_when_unhealthy)
         self._min_z, self._max_z = (float(v) for v in u._healthy_z_range)
         self._cf_lo, self._cf_hi = (float(v) for v in u._contact_force_range)
-        p0 = 2 if u._exclude_current_positions_from_observation else 0
+        self._p0 = p0 = 2 if u._exclude_current_positions_from_observation else 0
         self._with_cfrc = bool(u._include_cfrc_ext_in_observation)
-        # rows [qpos[p0:], qvel, qpos[:p0]]: the state vector (in another order, which its
-        # finiteness does not care about) whose first columns are the observation's
-        s = self._gather([[d.qpos[p0:], d.qvel, d.qpos[:p0]] for d in self._datas]).rows
-        self._s = s
         self._n_obs_state = nq - p0 + nv
-        self._z = s[:, 2 - p0]  # qpos[2]
-        self._cfrc = self._gather([[d.cfrc_ext] for d in self._datas]).rows  # (K, nbody × 6)
+        self._z = self._sims.qpos[:, 2]
+        self._cfrc = self._sims.out["cfrc_ext"]  # (K, nbody × 6)
         self._cf = np.zeros_like(self._cfrc)  # contact forces, clipped (bodies 0..)
         self._finite = np.zeros((K, nq + nv), bool)
         self._b = np.zeros(K, bool)
         self._contact_cost = np.zeros(K, np.float64)
 
-    def _x_view(self, data: mujoco.MjData) -> np.ndarray:
-        return data.xpos[self._body, 0:1]
+    def _make_sims(self, model: mujoco.MjModel, num: int, backend: str | None) -> _Sims:
+        if backend not in (None, "swap"):
+            raise ValueError(f"Ant-v5 steps with the 'swap' backend only, got {backend!r}")
+        return _SwapSims(model, num, rne=True, outputs=("cfrc_ext", "xpos"))
+
+    def _x_view(self) -> np.ndarray:
+        return self._sims.out["xpos"][:, 3 * self._body]
 
     def _reset(self, k: int, seed: int | None) -> np.ndarray:
-        # mj_resetData zeroes cfrc_ext, which mj_forward does not compute and the reset
-        # observation reads
-        self._datas[k].cfrc_ext[:] = 0.0
-        return super()._reset(k, seed)
+        obs = super()._reset(k, seed)
+        # the next step's x_before is the torso's position at the reset state, which
+        # set_state's mj_forward computes (mj_kinematics is the part of it that does)
+        sims = self._sims
+        assert isinstance(sims, _SwapSims)
+        sims.kinematics(k)
+        return obs
 
     def _qvel_noise(self, rng: np.random.Generator, scale: float) -> np.ndarray:
         return scale * rng.standard_normal(self._nv)
 
     def _write_obs(self, rows: slice) -> None:
-        # qpos[p0:], qvel, clip(cfrc_ext[1:]) (the contact forces of bodies 1..)
+        # reset: qpos[p0:], qvel, then zeros for cfrc_ext[1:], which mj_resetData zeroes and
+        # mj_forward does not compute
         n = self._n_obs_state
         obs = self.obs[rows]
-        obs[:, :n] = self._s[rows, :n]
+        obs[:, :n] = self._state_vec[rows, self._p0 :]
         if self._with_cfrc:
-            cf = obs[:, n:]
-            np.maximum(self._cfrc[rows, 6:], self._cf_lo, out=cf)
-            np.minimum(cf, self._cf_hi, out=cf)
-
-    def _step_sims(self, actions: np.ndarray) -> None:
-        step, rne = mujoco.mj_step, mujoco.mj_rnePostConstraint
-        m, fs = self._model, self._frame_skip
-        np.copyto(self._act64, actions)
-        for ctrl, a, d in zip(self._ctrls, self._act64_rows, self._datas, strict=True):
-            ctrl[:] = a
-            step(m, d, fs)
-            rne(m, d)
-        for g in self._gathers:
-            g.all()
+            obs[:, n:] = min(max(0.0, self._cf_lo), self._cf_hi)  # clip(0.0, lo, hi)
 
     def _step(self, actions: np.ndarray) -> bool:
         np.copyto(self._x_prev, self._x)
@@ -471,13 +561,13 @@ class _AntVecEnv(_MujocoVecEnv):
         cf, n = self._cf, self._n_obs_state
         np.maximum(self._cfrc, self._cf_lo, out=cf)
         np.minimum(cf, self._cf_hi, out=cf)
-        # observation: qpos[p0:], qvel, contact forces of bodies 1.. (= _write_obs)
+        # observation: qpos[p0:], qvel, contact forces of bodies 1..
         obs = self.obs
-        obs[:, :n] = self._s[:, :n]
+        obs[:, :n] = self._state_vec[:, self._p0 :]
         if self._with_cfrc:
             obs[:, n:] = cf[:, 6:]
         # health: the state vector all finite and min_z <= z <= max_z
-        np.isfinite(self._s, out=self._finite)
+        np.isfinite(self._state_vec, out=self._finite)
         np.logical_and.reduce(self._finite, axis=1, out=self._healthy)  # np.all
         z = self._z
         np.less_equal(self._min_z, z, out=self._b)
@@ -532,30 +622,39 @@ def make_vec_env(
     max_episode_steps: int | None = None,
     *,
     fast: bool = True,
+    backend: str | None = None,
 ) -> VecEnv:
     """Make ``num_envs`` copies of ``gym.make(env_id, **env_kwargs)`` stepped in lockstep.
 
     ``max_episode_steps`` defaults to the registered time limit (None = none). ``fast=False``
-    forces the generic path (for comparisons).
+    forces the generic path (for comparisons). ``backend`` picks how the MuJoCo fast path steps
+    its rows: "batch" (``mujoco.batch``), "swap" (one MjData in Python), or None for the best
+    available for the env.
     """
     if num_envs < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
     if max_episode_steps is not None and max_episode_steps < 1:
         raise ValueError(f"max_episode_steps must be >= 1 or None, got {max_episode_steps}")
+    if backend not in (None, "batch", "swap"):
+        raise ValueError(f"backend must be 'batch', 'swap' or None, got {backend!r}")
     kwargs = dict(env_kwargs or {})
     make_kw: dict[str, Any] = {}
     if max_episode_steps is not None:
         make_kw["max_episode_steps"] = int(max_episode_steps)
-    envs = [gym.make(env_id, **make_kw, **kwargs) for _ in range(num_envs)]
+    envs = [gym.make(env_id, **make_kw, **kwargs)]
     try:
         limit = envs[0].spec.max_episode_steps if envs[0].spec is not None else None
         if max_episode_steps is not None:
             limit = int(max_episode_steps)
-        cls: type[VecEnv] = _GenericVecEnv
         u = envs[0].unwrapped
+        fast_cls = None
         if fast and getattr(u, "render_mode", None) is None:
-            cls = _fast_paths().get(type(u), _GenericVecEnv)
-        return cls(envs, limit)
+            fast_cls = _fast_paths().get(type(u))
+        if fast_cls is not None:
+            # one env gives the model and parameters; the copies are rows of state
+            return fast_cls(envs[0], num_envs, limit, backend)
+        envs += [gym.make(env_id, **make_kw, **kwargs) for _ in range(num_envs - 1)]
+        return _GenericVecEnv(envs, limit)
     except BaseException:
         for env in envs:
             env.close()

@@ -70,11 +70,22 @@ def vec_loop(vec, seeds, actions_tka):
     return [np.array(s) for s in seen], [np.array(r) for r in rewards], episodes
 
 
-@pytest.mark.parametrize(("env_id", "kwargs", "limit", "steps", "fast"), CASES)
-def test_lockstep_envs_match_the_plain_gymnasium_loop(env_id, kwargs, limit, steps, fast):
-    vec = make_vec_env(env_id, kwargs, K, limit)
+# every fast case with each way of stepping the rows it can take (Ant: only "swap")
+BACKEND_CASES = [
+    (*case, backend)
+    for case in CASES
+    for backend in ((None, "swap") if case[4] and case[0] != "Ant-v5" else (None,))
+]
+
+
+@pytest.mark.parametrize(("env_id", "kwargs", "limit", "steps", "fast", "backend"), BACKEND_CASES)
+def test_lockstep_envs_match_the_plain_gymnasium_loop(env_id, kwargs, limit, steps, fast, backend):
+    vec = make_vec_env(env_id, kwargs, K, limit, backend=backend)
     try:
         assert vec.fast is fast
+        if fast:
+            expected = backend or ("swap" if env_id == "Ant-v5" else "batch")
+            assert vec.backend == expected
         rng = np.random.default_rng(7)
         actions = rng.uniform(vec.act_low, vec.act_high, size=(steps, K, vec.act_dim))
         actions = actions.astype(np.float32)  # what the policy emits
@@ -133,3 +144,10 @@ def test_bad_sizes_are_rejected():
         make_vec_env("Pendulum-v1", {}, 0)
     with pytest.raises(ValueError, match="max_episode_steps"):
         make_vec_env("Pendulum-v1", {}, 1, 0)
+
+
+def test_backend_choice_is_checked():
+    with pytest.raises(ValueError, match="backend"):
+        make_vec_env("Hopper-v5", {}, 1, backend="threads")
+    with pytest.raises(ValueError, match="swap"):
+        make_vec_env("Ant-v5", {}, 1, backend="batch")
