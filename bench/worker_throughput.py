@@ -5,14 +5,19 @@ For each environment, side by side in one process, interleaved in short slices r
 policy (gaussian-mlp 64-64) at its initial θ perturbed with σ = 0.02:
 
 * raw      ``mujoco.mj_step(model, data, nstep=frame_skip)`` alone, timed call by call, from states
-           (with their controls) recorded on a rollout of the same policy; for Ant-v5 also
-           ``raw+rne``, with the ``mj_rnePostConstraint`` gymnasium runs after each Ant step (its
-           observation reads the contact forces it computes);
+           (with their controls) recorded on the plain loop below; for Ant-v5 also ``raw+rne``,
+           with the ``mj_rnePostConstraint`` gymnasium runs after each Ant step (its observation
+           reads the contact forces it computes);
+* raw, engine's states   the same, from states the engine (default K) stepped its copies from,
+           replayed slot by slot in time order (for Ant with ``mj_rnePostConstraint``);
 * plain    the plain gymnasium loop a one-env worker would run: ``gym.make(env_id)``, one
            ``Policy(θ + σε)`` per episode, ``normalize`` + ``Policy.act`` + ``env.step`` per step;
 * K=...    ``dfd.worker.engine.Engine`` with K envs in lockstep, ``step_many(200)`` in a loop.
 
 Rates are medians over the rounds; ratios to raw are computed within each round, then the median.
+Each variant is divided by raw mj_step on the states it visits itself (the engine's rows by
+"raw, engine's states", the plain loop by "raw"), and also by "raw" on the plain loop's states:
+the two raw figures differ by what the trajectories happen to cost to simulate.
 
 Then, per K, a worker process on its own, driven as the worker service drives the engine
 (``step_many``, results encoded, a new θ every ``--update-every`` s with an evaluation quota every
@@ -38,6 +43,7 @@ import time
 from typing import Any
 
 ENVS = ["Hopper-v5", "Walker2d-v5", "HalfCheetah-v5", "Ant-v5"]
+RAW_ENGINE = "raw, engine's states"
 SIGMA = 0.02
 
 
@@ -162,7 +168,7 @@ def _compare_child(
     n_states: int,
     noise: tuple,
 ) -> dict[str, list[dict]]:
-    from dfd.worker.engine import Engine
+    from dfd.worker.engine import DEFAULT_ENVS_PER_PROC, Engine
 
     env, spec, msg, table = _setup(env_id, kwargs, noise)
     plain = _Plain(env, spec, msg, table)
@@ -170,6 +176,15 @@ def _compare_child(
     raws = {"raw": _Raw(env_id, kwargs, states, rne=False)}
     if env_id.startswith("Ant"):
         raws["raw+rne"] = _Raw(env_id, kwargs, states, rne=True)
+    rec = Engine(
+        env_id=env_id, env_kwargs=kwargs, spec=spec, noise=table, sigma=SIGMA,
+        num_envs=DEFAULT_ENVS_PER_PROC, seed=12345,
+    )  # fmt: skip
+    rec.set_theta(msg)
+    engine_states = _record_engine_states(rec, n_states)
+    rec.close()
+    if engine_states is not None:
+        raws[RAW_ENGINE] = _Raw(env_id, kwargs, engine_states, rne=env_id.startswith("Ant"))
     clock = time.perf_counter
     engines, sim_time = {}, {}
     for K in ks:
@@ -208,11 +223,38 @@ def _compare_child(
             }
         if r >= 0:
             for name, v in rnd.items():
-                v["ratio"] = v["rate"] / rnd["raw"]["rate"]
+                # every variant against raw mj_step on the states it visits itself, and against
+                # raw on the plain loop's states
+                own = RAW_ENGINE if name.startswith("K=") and RAW_ENGINE in rnd else "raw"
+                v["ratio"] = v["rate"] / rnd[own]["rate"]
+                v["ratio_plain_states"] = v["rate"] / rnd["raw"]["rate"]
                 out.setdefault(name, []).append(v)
     for eng in engines.values():
         eng.close()
     return out
+
+
+def _record_engine_states(eng: Any, n: int) -> Any:
+    """n integration states (with their controls) the engine's K rows were stepped from, slot by
+    slot in time order, as raw mj_step replays a trajectory; None if the env has no fast path."""
+    import numpy as np
+
+    sims = getattr(eng._vec, "_sims", None)
+    if sims is None:
+        return None
+    rows: list[Any] = []
+    inner = sims.step
+
+    def recording(nstep: int) -> None:
+        rows.append(sims.state.copy())
+        inner(nstep)
+
+    sims.step = recording
+    while len(rows) * eng.num_envs < n:
+        eng.step_many(200)
+    sims.step = inner
+    per_slot = np.stack(rows, axis=1)  # (K, steps, nstate)
+    return per_slot.reshape(-1, per_slot.shape[-1])[:n]
 
 
 def _time_sim_loop(eng: Any, clock: Any) -> list[float]:
@@ -238,6 +280,7 @@ def _worker_child(
     from dfd.protocol.normalizer import encode_obs_delta
     from dfd.protocol.records import encode_results
     from dfd.worker.engine import Engine
+    from dfd.worker.service import RESULTS_EVERY_S
 
     env, spec, msg, table = _setup(env_id, kwargs, noise)
     env.close()
@@ -256,7 +299,7 @@ def _worker_child(
     next_update, next_obs, deadline = t0 + update_every, t0 + 1.0, t0 + seconds
     theta, update = msg.theta.copy(), 0
     while True:
-        results = eng.step_many(200)
+        results = eng.step_many(200, RESULTS_EVERY_S)  # as the worker service calls it
         if results:
             encode_results(results)
         now = clock()
@@ -331,7 +374,7 @@ def main(argv: list[str] | None = None) -> None:
     )  # fmt: skip
     p.add_argument("--rounds", type=int, default=10, help="interleaved rounds")
     p.add_argument("--slice", type=float, default=0.5, help="seconds per variant per round")
-    p.add_argument("--states", type=int, default=3000, help="recorded states for raw mj_step")
+    p.add_argument("--states", type=int, default=20000, help="recorded states for raw mj_step")
     p.add_argument("--worker-seconds", type=float, default=6.0, help="worker run per K (0: skip)")
     p.add_argument("--update-every", type=float, default=0.25, help="seconds between new θ")
     p.add_argument("--noise-size", type=int, default=DEFAULT_TABLE_SIZE)
@@ -353,9 +396,10 @@ def main(argv: list[str] | None = None) -> None:
         flush=True,
     )
     lines = [
-        "| env | variant | env steps/s | ÷ raw mj_step (IQR) | µs/step (sim loop) | mean ep. len "
-        "| busy | RSS MiB: peak (private) |",
-        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "| env | variant | env steps/s | ÷ raw mj_step, own states (IQR) "
+        "| ÷ raw, plain loop's states | µs/step (sim loop) | mean ep. len | busy "
+        "| RSS MiB: peak (private) |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for env_id in args.envs:
         kwargs = {"terminate_when_unhealthy": False} if args.no_terminate and env_id in (
@@ -375,6 +419,7 @@ def main(argv: list[str] | None = None) -> None:
             ratio = statistics.median(r["ratio"] for r in rs)
             q = sorted(r["ratio"] for r in rs)
             spread = f" ({q[len(q) // 4]:.3f}–{q[(3 * len(q)) // 4]:.3f})" if len(q) >= 4 else ""
+            vs_plain = f"{statistics.median(r['ratio_plain_states'] for r in rs):.3f}"
             ep = ""
             if "eps" in rs[0]:
                 ep = f"{sum(r['steps'] for r in rs) / max(1, sum(r['eps'] for r in rs)):.0f}"
@@ -391,8 +436,8 @@ def main(argv: list[str] | None = None) -> None:
                 label = f"engine {name}" + (" (default)" if name[2:] == str(DEFAULT_ENVS_PER_PROC)
                                             else "")  # fmt: skip
             lines.append(
-                f"| {env_id} | {label} | {rate:.0f} | {ratio:.3f}{spread} | {us} | {ep} | {busy} "
-                f"| {rss} |"
+                f"| {env_id} | {label} | {rate:.0f} | {ratio:.3f}{spread} | {vs_plain} | {us} "
+                f"| {ep} | {busy} | {rss} |"
             )
         print("\n".join(lines[-len(per) :]), flush=True)
     print("\n" + "\n".join(lines))

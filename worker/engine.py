@@ -37,7 +37,7 @@ from dfd.protocol.noise import NoiseTable
 from dfd.protocol.normalizer import RunningStat
 from dfd.protocol.policy import PolicySpec
 from dfd.protocol.records import Result, signed_seed
-from dfd.worker.fastenv import VecEnv, make_vec_env
+from dfd.worker.fastenv import VecEnv, clip_into, make_vec_env
 
 if TYPE_CHECKING:
     from dfd.protocol.codec import ThetaMessage
@@ -89,9 +89,11 @@ class BatchedPolicy:
     :meth:`forward` and :meth:`act` equal :func:`dfd.protocol.policy.forward` and
     :func:`dfd.protocol.policy.actions` applied row by row, bit for bit; the Gaussian noise of
     :meth:`act` is one ``rng.standard_normal((K, A), dtype=float32)`` draw, i.e. the rows' draws in
-    row order. Each layer's weights and biases are stacked in their own contiguous (K, in, out)
-    and (K, 1, out) arrays, so every numpy call in the pass runs on contiguous operands. Results
-    are written to internal buffers, valid until the next call.
+    row order. The K parameter vectors are the rows of one (K, d) float32 array, :attr:`params`, in
+    the flat layout of :class:`PolicySpec` (W then b per layer): each layer's weights are a
+    (K, in, out) view of it whose matrices are contiguous, which is all the per-row BLAS call needs,
+    so a new α is written into its row once and never copied. Results are written to internal
+    buffers, valid until the next call.
     """
 
     def __init__(
@@ -99,16 +101,15 @@ class BatchedPolicy:
     ) -> None:
         self.spec = spec
         K, A = num, spec.act_dim
-        # (slice of θ, stacked array) for every W and b, and per layer (W, b or None, output)
-        self._parts: list[tuple[slice, np.ndarray]] = []
+        self.params = np.zeros((K, spec.num_params), np.float32)
+        """(K, d): row k is policy k's θ; the layers' weights and biases are views of it."""
+        # per layer (W, b or None, output)
         self._layers: list[tuple[np.ndarray, np.ndarray | None, np.ndarray]] = []
         for (w, b), (fan_in, fan_out) in zip(spec.param_slices(), spec.layer_shapes(), strict=True):
-            W = np.zeros((K, fan_in, fan_out), np.float32)
-            self._parts.append((w, W.reshape(K, -1)))
-            B = None
-            if b is not None:
-                B = np.zeros((K, 1, fan_out), np.float32)
-                self._parts.append((b, B.reshape(K, -1)))
+            W = self.params[:, w].reshape(K, fan_in, fan_out)
+            B = None if b is None else self.params[:, b].reshape(K, 1, fan_out)
+            if not (np.shares_memory(W, self.params) and W.strides[1:] == (4 * fan_out, 4)):
+                raise RuntimeError("the stacked weights must be views of the parameter rows")
             self._layers.append((W, B, np.zeros((K, 1, fan_out), np.float32)))
         self._x = np.zeros((K, 1, spec.obs_dim), np.float32)
         self.x = self._x.reshape(K, spec.obs_dim)
@@ -126,8 +127,7 @@ class BatchedPolicy:
 
     def set(self, k: int, theta_d: np.ndarray) -> None:
         """Policy k's parameters: θ in the flat layout of :class:`PolicySpec` (float32, (d,))."""
-        for sl, arr in self._parts:
-            arr[k] = theta_d[sl]
+        np.copyto(self.params[k], theta_d)
 
     def forward(self, obs_norm: np.ndarray | None = None) -> np.ndarray:
         """Outputs (K, out_dim) for normalized observations (K, obs_dim), or for :attr:`x`."""
@@ -164,8 +164,7 @@ class BatchedPolicy:
                 np.add(a, v, out=a, where=explore)
         else:
             np.copyto(a, self._out)
-        np.maximum(a, self._low, out=a)  # = np.clip for low <= high, NaN kept
-        np.minimum(a, self._high, out=a)
+        clip_into(a, self._low, self._high, out=a)
         return a
 
 
@@ -238,7 +237,6 @@ class Engine:
         self.counters = EngineCounters()
         self._d = spec.num_params
         self._sigma32 = np.float32(sigma)
-        self._alpha = np.zeros(self._d, np.float32)  # α of the episode being started
         vec = make_vec_env(env_id, env_kwargs, num_envs, max_episode_steps)
         self._vec: VecEnv | None = vec
         try:
@@ -259,7 +257,7 @@ class Engine:
         self._obs_lo = np.zeros((K, 1), np.float64)
         self._obs_hi = np.zeros((K, 1), np.float64)
         self._norm = np.zeros((K, n_obs), np.float64)
-        self._clip: float | None = None  # the obs clip when every slot's is the same
+        self._clip: tuple[np.float64, np.float64] | None = None  # (lo, hi) if all slots' agree
         self._explore = np.ones((K, 1), bool)  # False on evaluation slots (mean action)
         self._evaluating = False  # some slot runs an evaluation episode
         self._ret = np.zeros(K, np.float64)
@@ -326,18 +324,23 @@ class Engine:
                 if entry[1] == 0:
                     self._evals.popleft()
 
-    def step_many(self, max_steps: int) -> list[Result]:
+    def step_many(self, max_steps: int, budget_s: float = 0.0) -> list[Result]:
         """Advance all slots together for up to ``max_steps`` steps.
 
-        Returns the Results of the episodes that ended at the first step where any did, or ``[]``
-        after ``max_steps`` steps with none ending. Slots whose episode ended start their next
-        episode, on the newest θ, at the next step.
+        Slots whose episode ended start their next episode, on the newest θ, at the next step.
+        Returns the Results of the episodes that ended, at the first step where any did once
+        ``budget_s`` seconds have passed since the call began (by default at the first step where
+        any did), or after ``max_steps`` steps (``[]`` if none ended). A budget lets a caller
+        send results in batches instead of after every episode, at no cost to the slots, which
+        never wait.
         """
         if self._msg is None:
             raise RuntimeError("step_many before set_theta: the engine has no θ to run")
         if self._vec is None:
             raise RuntimeError("step_many after close")
-        t0 = time.perf_counter()
+        clock = time.perf_counter
+        t0 = clock()
+        out: list[Result] = []
         try:
             for _ in range(max_steps):
                 if self._free:
@@ -346,10 +349,12 @@ class Engine:
                     self._free.clear()
                 if self._step():
                     np.logical_or(self._vec.terminated, self._vec.truncated, out=self._done)
-                    return self._finish(np.flatnonzero(self._done).tolist())
-            return []
+                    out += self._finish(np.flatnonzero(self._done).tolist())
+                    if clock() - t0 >= budget_s:
+                        return out
+            return out
         finally:
-            self._busy_s += time.perf_counter() - t0
+            self._busy_s += clock() - t0
 
     def take_obs_delta(self) -> RunningStat:
         """Statistics of the raw observations the policy acted on since the last call."""
@@ -390,7 +395,6 @@ class Engine:
         if pair is not None and pair[1] != self._generation:
             self.counters.broken_pairs += 1
             pair = None
-        params = self._alpha
         if pair is None and self._evals:
             entry = self._evals[0]
             msg = entry[0]
@@ -398,7 +402,7 @@ class Engine:
             if entry[1] == 0:
                 self._evals.popleft()
             slot.evaluation, slot.seed = True, None
-            params = msg.theta
+            self._policy.set(k, msg.theta)
         else:
             if pair is not None:
                 slot.offset, slot.sign = pair[0], -1
@@ -408,11 +412,11 @@ class Engine:
                     slot.pair = (slot.offset, self._generation)
             slot.evaluation = False
             slot.seed = signed_seed(slot.offset, slot.sign)
-            # α = θ + (sign σ) ε, once per episode, then loaded into this slot's rows
+            # α = θ + (sign σ) ε, once per episode, straight into this slot's parameter row
             sigma = self._sigma32 if slot.sign == 1 else -self._sigma32
-            np.multiply(self.noise.get(slot.offset, self._d), sigma, out=params)
-            np.add(params, msg.theta, out=params)
-        self._policy.set(k, params)
+            alpha = self._policy.params[k]
+            np.multiply(self.noise.get(slot.offset, self._d), sigma, out=alpha)
+            np.add(alpha, msg.theta, out=alpha)
         slot.update = msg.update
         self._explore[k] = not slot.evaluation
         self._evaluating = not self._explore.all()
@@ -423,7 +427,8 @@ class Engine:
             self._obs_hi[k] = msg.obs_clip
             slot.norm = msg
             # one clip bound for all slots (the usual case) lets numpy take its scalar path
-            self._clip = msg.obs_clip if (self._obs_hi == msg.obs_clip).all() else None
+            c = np.float64(msg.obs_clip)
+            self._clip = (-c, c) if (self._obs_hi == c).all() else None
         self._ret[k] = 0.0
         vec.reset(k, None if slot.seeded else reset_seed(self.seed, k))
         slot.seeded = True
@@ -463,11 +468,9 @@ class Engine:
         n = self._norm
         np.subtract(obs, self._obs_mean, out=n)
         np.divide(n, self._obs_std, out=n)
-        lo, hi = (self._obs_lo, self._obs_hi) if self._clip is None else (-self._clip, self._clip)
-        np.maximum(n, lo, out=n)
-        np.minimum(n, hi, out=n)
+        lo, hi = (self._obs_lo, self._obs_hi) if self._clip is None else self._clip
         pol = self._policy
-        np.copyto(pol.x, n, casting="same_kind")
+        clip_into(n, lo, hi, out=pol.x, casting="same_kind")  # in float64, stored as float32
         pol.forward()
         a = pol.act(self._action_rng, self._explore if self._evaluating else None)
         ended = vec.step(a)

@@ -31,7 +31,7 @@ import mujoco
 import numpy as np
 from gymnasium.wrappers import OrderEnforcing, PassiveEnvChecker, TimeLimit
 
-__all__ = ["VecEnv", "make_vec_env"]
+__all__ = ["VecEnv", "clip_into", "make_vec_env"]
 
 _INTEGRATION = int(mujoco.mjtState.mjSTATE_INTEGRATION)
 _ALL = np.logical_and.reduce  # ndarray.all without its Python-level wrapper
@@ -431,9 +431,10 @@ class _PlanarVecEnv(_MujocoVecEnv):
         self._health = self._state_vec[:, 1 : 1 + len(lo)]  # from qpos[1] (z)
         self._h_lo = np.array(lo, np.float64)
         self._h_hi = np.array(hi, np.float64)
-        K = self.num_envs
-        self._b1 = np.zeros((K, len(lo)), bool)
-        self._b2 = np.zeros((K, len(lo)), bool)
+        # lo < x and x < hi side by side, so that one reduce over a row is np.all of both
+        n = len(lo)
+        self._b = np.zeros((self.num_envs, 2 * n), bool)
+        self._b1, self._b2 = self._b[:, :n], self._b[:, n:]
 
     def _step(self, actions: np.ndarray) -> bool:
         np.copyto(self._x_prev, self._x)
@@ -443,8 +444,7 @@ class _PlanarVecEnv(_MujocoVecEnv):
         cols = self._health
         np.less(self._h_lo, cols, out=self._b1)
         np.less(cols, self._h_hi, out=self._b2)
-        np.logical_and(self._b1, self._b2, out=self._b1)
-        np.logical_and.reduce(self._b1, axis=1, out=self._healthy)  # np.all
+        np.logical_and.reduce(self._b, axis=1, out=self._healthy)  # np.all
         # reward = (fw * ((x_after - x_before) / dt) + healthy * hr) - cw * sum(a^2)
         r = self._forward_velocity()
         _add_bonus(r, self._healthy, self._hr, self._tmp)
@@ -454,8 +454,7 @@ class _PlanarVecEnv(_MujocoVecEnv):
     def _write_obs(self, rows: slice) -> None:
         # qpos[p0:], clip(qvel, -10, 10)
         obs = self.obs[rows]
-        np.maximum(self._s[rows], self._obs_lo, out=obs)
-        np.minimum(obs, self._obs_hi, out=obs)
+        clip_into(self._s[rows], self._obs_lo, self._obs_hi, out=obs)
 
 
 class _HopperVecEnv(_PlanarVecEnv):
@@ -514,7 +513,7 @@ class _AntVecEnv(_MujocoVecEnv):
         self._hr = float(u._healthy_reward)
         self._term_unhealthy = bool(u._terminate_when_unhealthy)
         self._min_z, self._max_z = (float(v) for v in u._healthy_z_range)
-        self._cf_lo, self._cf_hi = (float(v) for v in u._contact_force_range)
+        self._cf_lo, self._cf_hi = (np.float64(v) for v in u._contact_force_range)
         self._p0 = p0 = 2 if u._exclude_current_positions_from_observation else 0
         self._with_cfrc = bool(u._include_cfrc_ext_in_observation)
         self._n_obs_state = nq - p0 + nv
@@ -559,8 +558,7 @@ class _AntVecEnv(_MujocoVecEnv):
         self._step_sims(actions)
         # contact forces = clip(cfrc_ext, lo, hi)
         cf, n = self._cf, self._n_obs_state
-        np.maximum(self._cfrc, self._cf_lo, out=cf)
-        np.minimum(cf, self._cf_hi, out=cf)
+        clip_into(self._cfrc, self._cf_lo, self._cf_hi, out=cf)
         # observation: qpos[p0:], qvel, contact forces of bodies 1..
         obs = self.obs
         obs[:, :n] = self._state_vec[:, self._p0 :]
@@ -584,6 +582,26 @@ class _AntVecEnv(_MujocoVecEnv):
         np.add(self._control_cost(actions, self._cw), cc, out=self._tmp)
         np.subtract(r, self._tmp, out=r)
         return self._terminate()
+
+
+def _clip_ufunc() -> np.ufunc | None:
+    core = getattr(np, "_core", None) or getattr(np, "core", None)
+    clip = getattr(getattr(core, "umath", None), "clip", None)
+    return clip if isinstance(clip, np.ufunc) else None
+
+
+_CLIP = _clip_ufunc()
+
+
+def clip_into(
+    x: np.ndarray, lo: Any, hi: Any, *, out: np.ndarray, casting: str = "same_kind"
+) -> None:
+    """out = clip(x, lo, hi) = minimum(maximum(x, lo), hi), NaN kept: np.clip's ufunc in one call
+    (np.clip's Python wrapper costs more than np.maximum and np.minimum together)."""
+    if _CLIP is not None:
+        _CLIP(x, lo, hi, out=out, casting=casting)
+    else:
+        np.copyto(out, np.minimum(np.maximum(x, lo), hi), casting=casting)
 
 
 def _scale(r: np.ndarray, w: float) -> None:

@@ -35,6 +35,10 @@ log = logging.getLogger(__name__)
 
 STATUS_EVERY_S = 2.0
 STEPS_PER_CALL = 200
+RESULTS_EVERY_S = 0.01
+"""Results are sent at most this often, the episodes that ended meanwhile in one message: a put per
+episode (every lockstep step or two for short episodes) cost ~1 % of a worker's time. 10 ms is a
+small delay next to an update's, and the slots never wait for it."""
 
 
 class WorkerStopError(Exception):
@@ -218,7 +222,7 @@ def _work(
             if t.ended(theta_inc):
                 log.info("the learner ended run %s", keys.run_id)
                 break
-            results = engine.step_many(STEPS_PER_CALL)
+            results = engine.step_many(STEPS_PER_CALL, RESULTS_EVERY_S)
             if results:
                 t.put_results(theta_inc, encode_results(results))
                 counters.episodes += len(results)

@@ -151,3 +151,20 @@ def test_backend_choice_is_checked():
         make_vec_env("Hopper-v5", {}, 1, backend="threads")
     with pytest.raises(ValueError, match="swap"):
         make_vec_env("Ant-v5", {}, 1, backend="batch")
+
+
+def test_clip_into_without_the_clip_ufunc_gives_the_same_bits(monkeypatch):
+    from dfd.worker import fastenv
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(0, 3, size=(5, 7))
+    x[0, 0], x[1, 1], x[2, 2] = np.nan, np.inf, -np.inf
+    lo = np.array([-np.inf, -1, -2, -1, -1, -0.5, -3])
+    out_fast = np.zeros((5, 7), np.float32)
+    fastenv.clip_into(x, lo, 1.5, out=out_fast)
+    monkeypatch.setattr(fastenv, "_CLIP", None)
+    out_slow = np.zeros((5, 7), np.float32)
+    fastenv.clip_into(x, lo, 1.5, out=out_slow)
+    ref = np.minimum(np.maximum(x, lo), 1.5).astype(np.float32)
+    np.testing.assert_array_equal(out_fast, ref)
+    np.testing.assert_array_equal(out_slow, ref)
