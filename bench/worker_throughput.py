@@ -168,7 +168,7 @@ def _compare_child(
     n_states: int,
     noise: tuple,
 ) -> dict[str, list[dict]]:
-    from dfd.worker.engine import DEFAULT_ENVS_PER_PROC, Engine
+    from dfd.worker.engine import Engine, default_envs_per_proc
 
     env, spec, msg, table = _setup(env_id, kwargs, noise)
     plain = _Plain(env, spec, msg, table)
@@ -178,7 +178,7 @@ def _compare_child(
         raws["raw+rne"] = _Raw(env_id, kwargs, states, rne=True)
     rec = Engine(
         env_id=env_id, env_kwargs=kwargs, spec=spec, noise=table, sigma=SIGMA,
-        num_envs=DEFAULT_ENVS_PER_PROC, seed=12345,
+        num_envs=default_envs_per_proc(env_id, kwargs), seed=12345,
     )  # fmt: skip
     rec.set_theta(msg)
     engine_states = _record_engine_states(rec, n_states)
@@ -298,11 +298,13 @@ def _worker_child(
     busy0, steps0 = eng.busy_s, eng.env_steps
     next_update, next_obs, deadline = t0 + update_every, t0 + 1.0, t0 + seconds
     theta, update = msg.theta.copy(), 0
+    pending, next_send = [], t0 + RESULTS_EVERY_S
     while True:
-        results = eng.step_many(200, RESULTS_EVERY_S)  # as the worker service calls it
-        if results:
-            encode_results(results)
+        pending += eng.step_many(200)
         now = clock()
+        if pending and now >= next_send:  # one message per RESULTS_EVERY_S, as the service
+            encode_results(pending)
+            pending, next_send = [], now + RESULTS_EVERY_S
         if now >= deadline:
             break
         if now >= next_update:  # a new θ, as the learner would publish it
@@ -364,13 +366,18 @@ def _machine() -> str:
 
 def main(argv: list[str] | None = None) -> None:
     from dfd.protocol.noise import DEFAULT_TABLE_SEED, DEFAULT_TABLE_SIZE, NoiseTable
-    from dfd.worker.engine import DEFAULT_ENVS_PER_PROC
+    from dfd.worker.engine import (
+        DEFAULT_ENVS_PER_PROC,
+        DEFAULT_ENVS_PER_PROC_FIXED_LENGTH,
+        default_envs_per_proc,
+    )
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--envs", nargs="+", default=ENVS)
     p.add_argument(
         "--ks", type=lambda s: [int(k) for k in s.split(",")], default=None,
-        help=f"envs per process to measure (default 1,4,8,{DEFAULT_ENVS_PER_PROC},32)",
+        help=f"envs per process to measure (default 1,4,8,{DEFAULT_ENVS_PER_PROC},"
+        f"{DEFAULT_ENVS_PER_PROC_FIXED_LENGTH})",
     )  # fmt: skip
     p.add_argument("--rounds", type=int, default=10, help="interleaved rounds")
     p.add_argument("--slice", type=float, default=0.5, help="seconds per variant per round")
@@ -384,7 +391,7 @@ def main(argv: list[str] | None = None) -> None:
         "the time limit, as a trained policy's do (no per-episode costs every ~20 steps)",
     )  # fmt: skip
     args = p.parse_args(argv)
-    ks = args.ks or sorted({1, 4, 8, DEFAULT_ENVS_PER_PROC, 32})
+    ks = args.ks or sorted({1, 4, 8, DEFAULT_ENVS_PER_PROC, DEFAULT_ENVS_PER_PROC_FIXED_LENGTH})
     noise = (DEFAULT_TABLE_SEED, args.noise_size)
     NoiseTable.shared(*noise)  # build the host's table once, before the children map it
     print(f"machine: {_machine()}; load average {os.getloadavg()[0]:.2f} at start")
@@ -392,7 +399,8 @@ def main(argv: list[str] | None = None) -> None:
         print("terminate_when_unhealthy=False for Hopper, Walker2d and Ant")
     print(
         f"{args.rounds} rounds x {args.slice:g} s slices; worker runs {args.worker_seconds:g} s; "
-        f"default K = {DEFAULT_ENVS_PER_PROC}",
+        f"default K = {DEFAULT_ENVS_PER_PROC} ({DEFAULT_ENVS_PER_PROC_FIXED_LENGTH} where episodes "
+        "always run to the time limit)",
         flush=True,
     )
     lines = [
@@ -433,8 +441,8 @@ def main(argv: list[str] | None = None) -> None:
                 rss = f"{w['rss'] / 2**20:.0f} ({w['private'] / 2**20:.0f})"
             label = name
             if name.startswith("K="):
-                label = f"engine {name}" + (" (default)" if name[2:] == str(DEFAULT_ENVS_PER_PROC)
-                                            else "")  # fmt: skip
+                default = default_envs_per_proc(env_id, kwargs)
+                label = f"engine {name}" + (" (default)" if name[2:] == str(default) else "")
             lines.append(
                 f"| {env_id} | {label} | {rate:.0f} | {ratio:.3f}{spread} | {vs_plain} | {us} "
                 f"| {ep} | {busy} | {rss} |"

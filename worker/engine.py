@@ -37,15 +37,17 @@ from dfd.protocol.noise import NoiseTable
 from dfd.protocol.normalizer import RunningStat
 from dfd.protocol.policy import PolicySpec
 from dfd.protocol.records import Result, signed_seed
-from dfd.worker.fastenv import VecEnv, clip_into, make_vec_env
+from dfd.worker.fastenv import VecEnv, clip_into, episodes_end_early, make_vec_env
 
 if TYPE_CHECKING:
     from dfd.protocol.codec import ThetaMessage
 
 __all__ = [
     "DEFAULT_ENVS_PER_PROC",
+    "DEFAULT_ENVS_PER_PROC_FIXED_LENGTH",
     "MAX_PENDING_EVALS_PER_ENV",
     "STAT_BLOCK_STEPS",
+    "default_envs_per_proc",
     "BatchedPolicy",
     "Engine",
     "EngineCounters",
@@ -56,10 +58,25 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 DEFAULT_ENVS_PER_PROC = 16
-"""Environments per worker process (the CLI's ``--envs-per-proc``). Chosen by measurement with
-``bench/worker_throughput.py`` (docs/performance.md): from 1 to 16 envs the per-step numpy work is
-amortised (0.58 → 0.86 of raw mj_step on Hopper-v5, 0.47 → 0.85 on HalfCheetah-v5); beyond 16
-nothing more is gained on Hopper, Walker2d and HalfCheetah, Ant-v5 gains ~3 % at 32."""
+"""Environments per worker process (the CLI's ``--envs-per-proc``) for envs whose episodes can end
+early. Chosen by measurement with ``bench/worker_throughput.py`` (docs/performance.md): from 1 to
+16 envs the per-step numpy work is amortised; past 16 Hopper-v5 and Walker2d-v5 gain at most 1-2 %,
+while every env in flight adds to the staleness of long episodes among short ones (an episode c
+times the mean length comes back about c·E/N updates late, learner/batcher.py), which the
+default staleness window was set for at 2 processes × 16 envs."""
+
+DEFAULT_ENVS_PER_PROC_FIXED_LENGTH = 32
+"""The default for envs whose episodes always run to the time limit (HalfCheetah-v5): every
+result is then equally stale, about E/N updates, and 32 envs gain ~1.5 % over 16 on
+HalfCheetah-v5, whose cheap simulation makes the per-step numpy work weigh most."""
+
+
+def default_envs_per_proc(env_id: str, env_kwargs: dict | None = None) -> int:
+    """The default envs per process for ``env_id``: see :data:`DEFAULT_ENVS_PER_PROC`."""
+    if episodes_end_early(env_id, env_kwargs):
+        return DEFAULT_ENVS_PER_PROC
+    return DEFAULT_ENVS_PER_PROC_FIXED_LENGTH
+
 
 MAX_PENDING_EVALS_PER_ENV = 4
 """Evaluation episodes that may wait for a free slot, per slot (the newest quota always fits)."""
@@ -92,8 +109,10 @@ class BatchedPolicy:
     row order. The K parameter vectors are the rows of one (K, d) float32 array, :attr:`params`, in
     the flat layout of :class:`PolicySpec` (W then b per layer): each layer's weights are a
     (K, in, out) view of it whose matrices are contiguous, which is all the per-row BLAS call needs,
-    so a new α is written into its row once and never copied. Results are written to internal
-    buffers, valid until the next call.
+    so a new α is written into its row once and its weights are never copied. The biases are
+    copied into contiguous (K, 1, out) arrays (:meth:`load`): an add over views strided by d costs
+    twice as much, every step. Results are written to internal buffers, valid until the next
+    call.
     """
 
     def __init__(
@@ -103,13 +122,17 @@ class BatchedPolicy:
         K, A = num, spec.act_dim
         self.params = np.zeros((K, spec.num_params), np.float32)
         """(K, d): row k is policy k's θ; the layers' weights and biases are views of it."""
-        # per layer (W, b or None, output)
+        # per layer (W, b or None, output), and (slice of θ, bias array) per bias
         self._layers: list[tuple[np.ndarray, np.ndarray | None, np.ndarray]] = []
+        self._biases: list[tuple[slice, np.ndarray]] = []
         for (w, b), (fan_in, fan_out) in zip(spec.param_slices(), spec.layer_shapes(), strict=True):
             W = self.params[:, w].reshape(K, fan_in, fan_out)
-            B = None if b is None else self.params[:, b].reshape(K, 1, fan_out)
             if not (np.shares_memory(W, self.params) and W.strides[1:] == (4 * fan_out, 4)):
                 raise RuntimeError("the stacked weights must be views of the parameter rows")
+            B = None
+            if b is not None:
+                B = np.zeros((K, 1, fan_out), np.float32)
+                self._biases.append((b, B.reshape(K, fan_out)))
             self._layers.append((W, B, np.zeros((K, 1, fan_out), np.float32)))
         self._x = np.zeros((K, 1, spec.obs_dim), np.float32)
         self.x = self._x.reshape(K, spec.obs_dim)
@@ -128,6 +151,13 @@ class BatchedPolicy:
     def set(self, k: int, theta_d: np.ndarray) -> None:
         """Policy k's parameters: θ in the flat layout of :class:`PolicySpec` (float32, (d,))."""
         np.copyto(self.params[k], theta_d)
+        self.load(k)
+
+    def load(self, k: int) -> None:
+        """Make policy k use what :attr:`params` row k now holds (written in place)."""
+        row = self.params[k]
+        for sl, B in self._biases:
+            np.copyto(B[k], row[sl])
 
     def forward(self, obs_norm: np.ndarray | None = None) -> np.ndarray:
         """Outputs (K, out_dim) for normalized observations (K, obs_dim), or for :attr:`x`."""
@@ -324,23 +354,19 @@ class Engine:
                 if entry[1] == 0:
                     self._evals.popleft()
 
-    def step_many(self, max_steps: int, budget_s: float = 0.0) -> list[Result]:
+    def step_many(self, max_steps: int) -> list[Result]:
         """Advance all slots together for up to ``max_steps`` steps.
 
-        Slots whose episode ended start their next episode, on the newest θ, at the next step.
-        Returns the Results of the episodes that ended, at the first step where any did once
-        ``budget_s`` seconds have passed since the call began (by default at the first step where
-        any did), or after ``max_steps`` steps (``[]`` if none ended). A budget lets a caller
-        send results in batches instead of after every episode, at no cost to the slots, which
-        never wait.
+        Returns the Results of the episodes that ended at the first step where any did, or ``[]``
+        after ``max_steps`` steps with none ending. Slots whose episode ended start their next
+        episode, on the newest θ, at the next step: a caller hands a newer θ in (``set_theta``)
+        between calls.
         """
         if self._msg is None:
             raise RuntimeError("step_many before set_theta: the engine has no θ to run")
         if self._vec is None:
             raise RuntimeError("step_many after close")
-        clock = time.perf_counter
-        t0 = clock()
-        out: list[Result] = []
+        t0 = time.perf_counter()
         try:
             for _ in range(max_steps):
                 if self._free:
@@ -349,12 +375,10 @@ class Engine:
                     self._free.clear()
                 if self._step():
                     np.logical_or(self._vec.terminated, self._vec.truncated, out=self._done)
-                    out += self._finish(np.flatnonzero(self._done).tolist())
-                    if clock() - t0 >= budget_s:
-                        return out
-            return out
+                    return self._finish(np.flatnonzero(self._done).tolist())
+            return []
         finally:
-            self._busy_s += clock() - t0
+            self._busy_s += time.perf_counter() - t0
 
     def take_obs_delta(self) -> RunningStat:
         """Statistics of the raw observations the policy acted on since the last call."""
@@ -417,6 +441,7 @@ class Engine:
             alpha = self._policy.params[k]
             np.multiply(self.noise.get(slot.offset, self._d), sigma, out=alpha)
             np.add(alpha, msg.theta, out=alpha)
+            self._policy.load(k)
         slot.update = msg.update
         self._explore[k] = not slot.evaluation
         self._evaluating = not self._explore.all()

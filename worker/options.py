@@ -19,7 +19,8 @@ class WorkerOptions:
     procs: int = 1
     """Worker processes to run on this host; they share one noise table."""
     envs_per_proc: int = 0
-    """Envs each process steps in lockstep with one batched forward pass (0: the default)."""
+    """Envs each process steps in lockstep with one batched forward pass (0: the default, 16, or 32
+    for envs whose episodes always run to the time limit, such as HalfCheetah-v5)."""
     mode: str = "client"
     """Zenoh session mode: client (of the learner or a router) or peer."""
     zenoh_config: Path | None = None

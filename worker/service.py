@@ -24,10 +24,10 @@ from dfd.protocol.keys import Keys
 from dfd.protocol.noise import NoiseTable
 from dfd.protocol.normalizer import encode_obs_delta
 from dfd.protocol.policy import PolicySpec
-from dfd.protocol.records import encode_results
+from dfd.protocol.records import MAX_BATCH_RECORDS, Result, encode_results
 from dfd.protocol.runconfig import RunConfig
 from dfd.protocol.status import WorkerStatus, encode_status
-from dfd.worker.engine import DEFAULT_ENVS_PER_PROC, Engine
+from dfd.worker.engine import Engine, default_envs_per_proc
 from dfd.worker.options import WorkerOptions
 from dfd.worker.transport import TransportStopError, WorkerTransport, open_worker_transport
 
@@ -36,9 +36,10 @@ log = logging.getLogger(__name__)
 STATUS_EVERY_S = 2.0
 STEPS_PER_CALL = 200
 RESULTS_EVERY_S = 0.01
-"""Results are sent at most this often, the episodes that ended meanwhile in one message: a put per
-episode (every lockstep step or two for short episodes) cost ~1 % of a worker's time. 10 ms is a
-small delay next to an update's, and the slots never wait for it."""
+"""Results are sent at most this often, the episodes that ended meanwhile in one message (up to
+MAX_BATCH_RECORDS): a put per episode, every lockstep step or two for short episodes, cost ~1 % of
+a worker's time. The engine still returns at every episode end, so new episodes always start on
+the newest θ received; only the sending waits, at most 10 ms."""
 
 
 class WorkerStopError(Exception):
@@ -104,7 +105,7 @@ def _build_engine(cfg: RunConfig, noise: NoiseTable, opts: WorkerOptions, seed: 
         spec=spec,
         noise=noise,
         sigma=cfg.sigma,
-        num_envs=opts.envs_per_proc or DEFAULT_ENVS_PER_PROC,
+        num_envs=opts.envs_per_proc or default_envs_per_proc(cfg.env_id, cfg.env_kwargs),
         seed=seed,
         antithetic=cfg.method == "es",
     )
@@ -131,9 +132,10 @@ def run_worker(opts: WorkerOptions, stop: threading.Event, index: int = 0) -> in
         log.error("%s", exc)
         return 1
     log.info(
-        "worker %s exits: %d episodes sent in %d messages",
+        "worker %s exits: %d episodes, %d results sent in %d messages",
         worker_id,
         counters.episodes,
+        counters.results_sent,
         counters.messages_sent,
     )
     return 0
@@ -154,8 +156,17 @@ def _work(
     noise: NoiseTable | None = None
     theta_inc: int | None = None
     theta_update = -1
-    last_obs = last_status = time.monotonic()
+    last_obs = last_status = last_send = time.monotonic()
     busy_mark = (0.0, time.monotonic())
+    pending: list[Result] = []  # results not sent yet: at most RESULTS_EVERY_S old
+
+    def send_pending() -> None:
+        if pending and theta_inc is not None:
+            t.put_results(theta_inc, encode_results(pending))
+            counters.results_sent += len(pending)
+            counters.messages_sent += 1
+        pending.clear()
+
     try:
         last_theta_t = time.monotonic()
         paused = False
@@ -168,6 +179,7 @@ def _work(
                 # silence means it is gone or unreachable, and episodes now would reach no one.
                 if not paused:
                     paused = True
+                    send_pending()
                     log.warning(
                         "no θ from the learner for %.0f s: pausing until it is back",
                         opts.pause_after_s,
@@ -192,6 +204,7 @@ def _work(
                     stop.wait(0.2)
                     continue
                 if engine is not None:
+                    send_pending()  # to the learner they were made for
                     counters.abandoned_incarnations += 1
                     engine.close()
                     log.info(
@@ -222,13 +235,15 @@ def _work(
             if t.ended(theta_inc):
                 log.info("the learner ended run %s", keys.run_id)
                 break
-            results = engine.step_many(STEPS_PER_CALL, RESULTS_EVERY_S)
-            if results:
-                t.put_results(theta_inc, encode_results(results))
-                counters.episodes += len(results)
-                counters.results_sent += len(results)
-                counters.messages_sent += 1
+            results = engine.step_many(STEPS_PER_CALL)
+            counters.episodes += len(results)
+            pending += results
             now = time.monotonic()
+            if pending and (
+                now - last_send >= RESULTS_EVERY_S or len(pending) >= MAX_BATCH_RECORDS
+            ):
+                send_pending()
+                last_send = now
             if now - last_obs >= cfg.obs_stat_every_s:
                 delta = engine.take_obs_delta()
                 if delta.count > 0:
@@ -251,6 +266,10 @@ def _work(
                 busy_mark = (engine.busy_s, now)
                 last_status = now
     finally:
+        try:
+            send_pending()  # the last few ms of results, on any way out
+        except Exception as exc:  # the session may be gone: say what is lost
+            log.warning("%d results could not be sent at exit: %s", len(pending), exc)
         if engine is not None:
             engine.close()
 

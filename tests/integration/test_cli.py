@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import signal
 import subprocess
 import sys
@@ -126,9 +127,9 @@ def test_serve_with_local_workers_and_a_late_worker(tmp_path):
     assert summary["stop_reason"] == "SIGINT" and summary["completed"] is False
     assert summary["updates"] == rows[-1]["update"]
     assert max(m["workers"] for m in rows) == 3, "the late worker never joined"
-    # its records were used: it reports episodes sent, and the learner counted them
-    sent = [line for line in late_out.splitlines() if "episodes sent" in line]
-    assert sent and int(sent[-1].split(": ")[-1].split()[0]) > 0, late_out
+    # its records were used: it reports results sent, and the learner counted them
+    sent = re.findall(r"exits: \d+ episodes, (\d+) results sent", late_out)
+    assert sent and int(sent[-1]) > 0, late_out
     assert summary["results_by_worker"] and len(summary["results_by_worker"]) == 3
     assert all(n > 0 for n in summary["results_by_worker"].values())
     config = tomllib.loads((run_dir / "config.toml").read_text())

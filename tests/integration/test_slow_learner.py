@@ -150,7 +150,7 @@ class FastPublisher:
         self._stack.close()
 
 
-def run_slow_learner(tmp_path: Path, stop_s: float = STOP_S, budget: int = 700_000) -> dict:
+def run_slow_learner(tmp_path: Path, stop_s: float = STOP_S, budget: int = 1_500_000) -> dict:
     """The scenario; returns its figures (checked by the test, printed by bench/fault_matrix)."""
     port = free_port()
     run_dir = tmp_path / "run"

@@ -20,9 +20,11 @@ from dfd.protocol.policy import Policy, PolicySpec, actions, forward
 from dfd.protocol.records import split_seed
 from dfd.worker.engine import (
     DEFAULT_ENVS_PER_PROC,
+    DEFAULT_ENVS_PER_PROC_FIXED_LENGTH,
     MAX_PENDING_EVALS_PER_ENV,
     BatchedPolicy,
     Engine,
+    default_envs_per_proc,
     reset_seed,
     rng_for,
 )
@@ -278,7 +280,16 @@ def test_counters_and_timing(noise):
         assert eng.counters.episodes == 4
         eng.step_many(3)
         assert eng.env_steps == 52  # no slot idles: the next episodes started at once
-    assert DEFAULT_ENVS_PER_PROC >= 1
+
+
+def test_default_envs_per_proc_depends_on_whether_episodes_end_early():
+    assert default_envs_per_proc("Hopper-v5") == DEFAULT_ENVS_PER_PROC
+    assert default_envs_per_proc("Ant-v5") == DEFAULT_ENVS_PER_PROC
+    assert default_envs_per_proc("Pendulum-v1") == DEFAULT_ENVS_PER_PROC  # not known: early
+    assert default_envs_per_proc("HalfCheetah-v5") == DEFAULT_ENVS_PER_PROC_FIXED_LENGTH
+    no_end = {"terminate_when_unhealthy": False}
+    assert default_envs_per_proc("Walker2d-v5", no_end) == DEFAULT_ENVS_PER_PROC_FIXED_LENGTH
+    assert DEFAULT_ENVS_PER_PROC_FIXED_LENGTH >= DEFAULT_ENVS_PER_PROC >= 1
 
 
 def test_message_arrays_must_match_the_policy(noise):

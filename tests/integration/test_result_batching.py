@@ -1,0 +1,55 @@
+"""Workers send the results of ~10 ms per message, and none is lost on the way out.
+
+A real learner and one real worker over Zenoh/TCP on 127.0.0.1, InvertedPendulum-v5 at its initial
+policy (episodes of a handful of steps, so many end every millisecond). The worker is stopped
+while the run goes on: what it had not sent yet is sent on its way out, and every result it sent
+reached the learner, taken in or rejected with a reason.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+import time
+
+from tests.integration.helpers import (
+    LearnerThread,
+    WorkerThread,
+    free_port,
+    learner_options,
+    read_summary,
+    wait_for,
+    worker_options,
+)
+
+EXIT_LINE = re.compile(r"exits: (\d+) episodes, (\d+) results sent in (\d+) messages")
+
+
+def test_results_are_batched_and_all_reach_the_learner(tmp_path, caplog):
+    caplog.set_level(logging.INFO, logger="dfd.worker.service")
+    port = free_port()
+    opts = learner_options(
+        tmp_path, port, total_timesteps=10**9, batch_size=20, policy="linear", eval_every=10**6
+    )
+    learner = LearnerThread(opts).start()
+    worker = WorkerThread(worker_options(port, envs_per_proc=4, seed=1)).start()
+    try:
+        metrics = tmp_path / "run" / "metrics.jsonl"
+        assert wait_for(lambda: metrics.exists() and len(metrics.read_text().splitlines()) > 30,
+                        timeout=90), "no updates"  # fmt: skip
+        worker.stop()
+        # the worker is gone; give its last message time to arrive before the learner stops
+        time.sleep(2.0)
+    finally:
+        learner.stop_event.set()
+        assert learner.join(timeout=60) == 0
+    lines = [m for r in caplog.records if (m := EXIT_LINE.search(r.getMessage()))]
+    assert len(lines) == 1, "the worker logged no exit line"
+    episodes, sent, messages = (int(g) for g in lines[0].groups())
+    assert sent == episodes > 100
+    assert messages < sent / 3, (messages, sent)  # several episodes per message
+    summary = read_summary(tmp_path / "run")
+    received = sum(summary["results_by_worker"].values()) + sum(
+        summary["rejected_by_reason"].values()
+    )
+    assert received == sent, (summary["results_by_worker"], summary["rejected_by_reason"], sent)
