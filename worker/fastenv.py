@@ -323,11 +323,17 @@ class _MujocoVecEnv(VecEnv):
         s[:] = self._reset_state
 
     def _make_sims(self, model: mujoco.MjModel, num: int, backend: str | None) -> _Sims:
+        if backend not in (None, "batch", "swap"):
+            raise ValueError(f"backend must be 'batch', 'swap' or None, got {backend!r}")
         if backend == "swap" or (backend is None and not _batch_available()):
             return _SwapSims(model, num)
-        if backend not in (None, "batch"):
-            raise ValueError(f"backend must be 'batch', 'swap' or None, got {backend!r}")
-        return _BatchSims(model, num)
+        try:
+            return _BatchSims(model, num)
+        except (TypeError, AttributeError, RuntimeError):
+            if backend == "batch":
+                raise
+            # a mujoco.batch unlike the one this was written for: the Python loop is exact too
+            return _SwapSims(model, num)
 
     def _x_view(self) -> np.ndarray:
         """(K,) the x coordinate the forward reward differentiates: qpos[0] (Ant: the torso's)."""
