@@ -35,11 +35,12 @@ log = logging.getLogger(__name__)
 
 STATUS_EVERY_S = 2.0
 STEPS_PER_CALL = 200
-RESULTS_EVERY_S = 0.01
+RESULTS_EVERY_S = 0.025
 """Results are sent at most this often, the episodes that ended meanwhile in one message (up to
-MAX_BATCH_RECORDS): a put per episode, every lockstep step or two for short episodes, cost ~1 % of
-a worker's time. The engine still returns at every episode end, so new episodes always start on
-the newest θ received; only the sending waits, at most 10 ms."""
+MAX_BATCH_RECORDS). Measured with py-spy on a Hopper-v5 worker beside its learner on 2 cores: at
+one put per 10 ms the puts took 0.9 % of the worker's time (~90 µs each), and one per episode
+costs more still. The engine still returns at every episode end, so new episodes always start on
+the newest θ received; only the sending waits, at most 25 ms, a fraction of an update's time."""
 
 
 class WorkerStopError(Exception):

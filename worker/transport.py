@@ -35,6 +35,7 @@ class WorkerTransport:
         self._ended: set[int] = set()
         self._decls: list = []
         self._pubs: dict[str, zenoh.Publisher] = {}
+        self._result_pubs: dict[int, zenoh.Publisher] = {}  # by learner incarnation
         self.keys: Keys | None = None
         self.worker_id: str | None = None
         self.bad_theta = 0
@@ -131,14 +132,14 @@ class WorkerTransport:
 
     # --------------------------------------------------------------- puts
     def put_results(self, incarnation: int, payload: bytes) -> None:
-        assert self.keys is not None
-        key = self.keys.results_for(incarnation, self.worker_id)
-        pub = self._pubs.get(key)
+        pub = self._result_pubs.get(incarnation)
         if pub is None:
+            assert self.keys is not None
+            key = self.keys.results_for(incarnation, self.worker_id)
             pub = self.session.declare_publisher(
                 key, congestion_control=zenoh.CongestionControl.BLOCK
             )
-            self._pubs[key] = pub
+            self._result_pubs[incarnation] = pub
         pub.put(payload)
 
     def put_obs(self, payload: bytes) -> None:
@@ -148,7 +149,7 @@ class WorkerTransport:
         self._pubs["status"].put(payload)
 
     def close(self) -> None:
-        for d in self._decls + list(self._pubs.values()):
+        for d in self._decls + list(self._pubs.values()) + list(self._result_pubs.values()):
             try:
                 d.undeclare()
             except Exception:
