@@ -115,6 +115,8 @@ class WorkerTransport:
 
     def take_theta(self) -> ThetaMessage | None:
         """The newest θ received since the last call, decoded; None if none arrived."""
+        if self._theta_payload is None:  # the common case, without the lock (one atomic read)
+            return None
         with self._lock:
             payload, self._theta_payload = self._theta_payload, None
         if payload is None:
