@@ -39,7 +39,7 @@ from dfd.protocol.normalizer import RunningStat, decode_obs_delta
 from dfd.protocol.policy import PolicySpec
 from dfd.protocol.records import Result, decode_results, split_seed
 from dfd.protocol.runconfig import RunConfig, encode_run_config
-from dfd.protocol.status import decode_status
+from dfd.protocol.status import WorkerStatus, decode_status
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +50,11 @@ CONFIG = "config.toml"
 CHECKPOINT_MIN_INTERVAL_S = 2.0
 """A checkpoint (an fsync of the whole state) at most this often, however fast updates come."""
 THETA_REPEAT_S = 2.0
+STATUS_FRESH_S = 10.0
+"""A worker's status counts in the metrics for this long (workers report every 2 s): a worker that
+left stops weighing on ``worker_busy_fraction``."""
+MAX_TRACKED_WORKERS = 10_000
+"""Workers whose last status is kept; statuses from more are dropped (``status_overflow``)."""
 """With no update for this long, θ_u is broadcast again. A worker that was not connected when θ_u
 went out (it reconnected to a restarted learner, or its link was down) would otherwise keep
 working for a θ no learner uses, and a learner waiting for results of θ_u would wait forever.
@@ -104,7 +109,7 @@ class Learner:
         self.update_timesteps: dict[int, int] = {self.update: self.timesteps}
         self.eval_history: list[tuple[int, int, float]] = []  # (update, timesteps at u, mean)
         self.last_estimate = None
-        self.worker_busy: dict[str, float] = {}
+        self.worker_status: dict[str, tuple[float, WorkerStatus]] = {}  # key: (when, last)
         self.results_by_worker: Counter[str] = Counter()
         self._rlog = _RateLimitedLog()
 
@@ -194,7 +199,36 @@ class Learner:
         except ProtocolError as exc:
             self._reject("malformed_status", str(exc), now)
             return
-        self.worker_busy[key] = status.busy
+        if key not in self.worker_status and len(self.worker_status) >= MAX_TRACKED_WORKERS:
+            for k in [k for k, (t, _) in self.worker_status.items() if now - t > STATUS_FRESH_S]:
+                del self.worker_status[k]
+            if len(self.worker_status) >= MAX_TRACKED_WORKERS:
+                self._reject("status_overflow", f"more than {MAX_TRACKED_WORKERS} workers", now)
+                return
+        self.worker_status[key] = (now, status)
+
+    def worker_figures(self, now: float) -> dict[str, float | None]:
+        """Mean busy fraction and largest peak RSS (MiB) of the workers that reported lately."""
+        fresh = [s for t, s in self.worker_status.values() if now - t <= STATUS_FRESH_S]
+        if not fresh:
+            return {"worker_busy_fraction": None, "worker_peak_rss_mib": None}
+        return {
+            "worker_busy_fraction": float(np.mean([s.busy for s in fresh])),
+            "worker_peak_rss_mib": round(max(s.rss for s in fresh) / 2**20, 1),
+        }
+
+    def worker_table(self) -> dict[str, dict]:
+        """Each worker's last status, by worker id (for summary.json)."""
+        return {
+            key.rsplit("/", 1)[-1]: {
+                "busy": round(s.busy, 4),
+                "env_steps": s.env_steps,
+                "episodes": s.episodes,
+                "envs": s.envs,
+                "peak_rss_mib": round(s.rss / 2**20, 1),
+            }
+            for key, (_, s) in self.worker_status.items()
+        }
 
     def _reject(self, reason: str, msg: str, now: float) -> None:
         self.rejected[reason] += 1
@@ -545,11 +579,7 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
                     "discarded": learner.batcher.discarded_total,
                     "rejected": sum(learner.rejected.values()),
                     "workers": workers,
-                    "worker_busy_fraction": (
-                        float(np.mean(list(learner.worker_busy.values())))
-                        if learner.worker_busy
-                        else None
-                    ),
+                    **learner.worker_figures(time.monotonic()),
                 }
                 pending_eval = None
                 metrics.write(json.dumps(row) + "\n")
@@ -589,6 +619,7 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
         "rejected": sum(learner.rejected.values()),
         "rejected_by_reason": dict(learner.rejected),
         "results_by_worker": dict(learner.results_by_worker),
+        "worker_status": learner.worker_table(),
         "stop_reason": stop.reason,
         "completed": learner.budget_left <= 0,
     }

@@ -32,6 +32,8 @@ METRIC_FIELDS = {
     "discarded",
     "rejected",
     "workers",
+    "worker_busy_fraction",
+    "worker_peak_rss_mib",
 }
 SUMMARY_FIELDS = {
     "env",
@@ -44,6 +46,7 @@ SUMMARY_FIELDS = {
     "final_eval_return",
     "discarded",
     "rejected",
+    "worker_status",
 }
 
 
@@ -106,9 +109,11 @@ def test_serve_with_local_workers_and_a_late_worker(tmp_path):
         if not wait_for(joined, timeout=120):
             terminate(late)
             raise AssertionError(f"the late worker never showed up: {_log(tmp_path, 'late')}")
-        # its engine runs: give it a few more updates' worth of episodes
-        n = len(read_metrics(run_dir))
+        # its engine runs: give it a few more updates' worth of episodes, and time for a
+        # status report (every 2 s)
+        n, t_join = len(read_metrics(run_dir)), time.monotonic()
         assert wait_for(lambda: len(read_metrics(run_dir)) >= n + 30, timeout=60)
+        time.sleep(max(0.0, t_join + 3.0 - time.monotonic()))
         learner.send_signal(signal.SIGINT)
         assert learner.wait(timeout=60) == 0, _log(tmp_path, "learner")
         # the late worker exits on the learner's end-of-run message
@@ -132,6 +137,14 @@ def test_serve_with_local_workers_and_a_late_worker(tmp_path):
     assert sent and int(sent[-1]) > 0, late_out
     assert summary["results_by_worker"] and len(summary["results_by_worker"]) == 3
     assert all(n > 0 for n in summary["results_by_worker"].values())
+    # every worker process reported its busy fraction and resident memory
+    status = summary["worker_status"]
+    assert set(status) == set(summary["results_by_worker"]), status
+    assert sorted(w["envs"] for w in status.values()) == [2, 16, 16]  # late: --envs-per-proc 2
+    assert all(0.0 <= w["busy"] <= 1.0 and w["peak_rss_mib"] > 20 for w in status.values())
+    assert all(w["env_steps"] > 0 and w["episodes"] > 0 for w in status.values())
+    late_rows = [m for m in rows if m["worker_busy_fraction"] is not None]
+    assert late_rows and all(m["worker_peak_rss_mib"] > 20 for m in late_rows)
     config = tomllib.loads((run_dir / "config.toml").read_text())
     assert config["env"] == "InvertedPendulum-v5" and config["local-workers"] == 2
     assert (run_dir / "checkpoint.npz").exists()

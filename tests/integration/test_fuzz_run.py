@@ -624,7 +624,7 @@ def test_classifier_agrees_with_a_learner_on_every_kind_of_payload():
     counts = learner.batcher.counts
     assert counts[Verdict.ACCEPTED] == counts[Verdict.EVALUATION] == 0  # nothing taken in
     assert not learner.results_by_worker and learner.obs_stat.count == 0
-    assert not learner.worker_busy
+    assert not learner.worker_status
     assert set(plan.kinds) == {g for g, _ in GENERATORS}
     assert all(plan.expected[r] > 0 for r in REASONS)
 
