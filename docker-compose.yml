@@ -84,7 +84,8 @@ services:
     restart: unless-stopped
     environment:
       <<: *run-env
-      DFD_PROCS:
+      # one rollout process per container unless set (`dfd-worker` alone takes one per CPU)
+      DFD_PROCS: ${DFD_PROCS:-1}
       DFD_ENVS_PER_PROC:
 
 volumes:

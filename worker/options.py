@@ -16,8 +16,9 @@ class WorkerOptions:
     """Zenoh endpoint(s) of the learner or of a router, comma separated (e.g. tcp/HOST:7447)."""
     run_id: str = ""
     """Run to work for; default: the one run that answers at --connect."""
-    procs: int = 1
-    """Worker processes to run on this host; they share one noise table."""
+    procs: int = 0
+    """Worker processes to run on this host, each busy on one CPU; they share one noise table (0:
+    one per CPU this program may use: its CPU affinity, capped by a cgroup CPU quota)."""
     envs_per_proc: int = 0
     """Envs each process steps in lockstep with one batched forward pass (0: the default, 16, or 32
     for envs whose episodes always run to the time limit, such as HalfCheetah-v5)."""
@@ -37,8 +38,8 @@ class WorkerOptions:
     def validate(self) -> WorkerOptions:
         if not self.connect:
             raise WorkerOptionError("--connect needs at least one endpoint, e.g. tcp/HOST:7447")
-        if self.procs < 1:
-            raise WorkerOptionError(f"--procs must be >= 1, got {self.procs}")
+        if self.procs < 0:
+            raise WorkerOptionError(f"--procs must be >= 0, got {self.procs}")
         if self.envs_per_proc < 0:
             raise WorkerOptionError(f"--envs-per-proc must be >= 0, got {self.envs_per_proc}")
         if self.mode not in ("client", "peer"):

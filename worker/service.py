@@ -10,6 +10,7 @@ running on the old θ are abandoned — no learner could use them — and the co
 from __future__ import annotations
 
 import logging
+import math
 import multiprocessing as mp
 import os
 import resource
@@ -293,10 +294,42 @@ def _setup_logging(level: str) -> None:
     )
 
 
+def usable_cpus() -> int:
+    """CPUs this process may run on: its affinity mask, capped by a cgroup CPU quota (a container's
+    CPU limit: cgroup v2 ``cpu.max``, or v1 ``cpu.cfs_quota_us`` / ``cpu.cfs_period_us``)."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        n = os.cpu_count() or 1
+    quota = _cgroup_cpu_quota()
+    if quota is not None:
+        n = min(n, max(1, math.ceil(quota)))
+    return max(1, n)
+
+
+def _cgroup_cpu_quota(root: str = "/sys/fs/cgroup") -> float | None:
+    """The CPU quota of this process's cgroup in CPUs, None if there is none."""
+    try:
+        with open(os.path.join(root, "cpu.max")) as f:  # cgroup v2: "<quota> <period>"
+            quota, period = f.read().split()[:2]
+        return None if quota == "max" else int(quota) / int(period)
+    except (OSError, ValueError):
+        pass
+    try:
+        with open(os.path.join(root, "cpu", "cpu.cfs_quota_us")) as f:
+            quota_us = int(f.read())
+        with open(os.path.join(root, "cpu", "cpu.cfs_period_us")) as f:
+            period_us = int(f.read())
+        return None if quota_us <= 0 else quota_us / period_us
+    except (OSError, ValueError):
+        return None
+
+
 def run(opts: WorkerOptions) -> int:
     """`dfd-worker`: one process, or `--procs N` spawned processes sharing one noise table."""
     _setup_logging(opts.log_level)
-    if opts.procs <= 1:
+    n_procs = opts.procs or usable_cpus()
+    if n_procs <= 1:
         stop = threading.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda s, f: stop.set())
@@ -304,7 +337,7 @@ def run(opts: WorkerOptions) -> int:
     # spawn, not fork: a fork after a Zenoh session was opened hangs the child
     ctx = mp.get_context("spawn")
     procs = [
-        ctx.Process(target=_child_main, args=(opts, i), daemon=False) for i in range(opts.procs)
+        ctx.Process(target=_child_main, args=(opts, i), daemon=False) for i in range(n_procs)
     ]
     stopping = threading.Event()
 

@@ -93,7 +93,8 @@ def test_serve_with_local_workers_and_a_late_worker(tmp_path):
         ), "no updates"
         # a worker that joins later needs nothing but the address (run id discovered)
         late = subprocess.Popen(
-            cli("dfd-worker", "--connect", f"tcp/127.0.0.1:{port}", "--envs-per-proc", "2"),
+            cli("dfd-worker", "--connect", f"tcp/127.0.0.1:{port}", "--procs", "1",
+                "--envs-per-proc", "2"),
             stdout=(tmp_path / "late.log").open("w"),
             stderr=subprocess.STDOUT,
             start_new_session=True,

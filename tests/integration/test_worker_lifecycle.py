@@ -21,7 +21,8 @@ from tests.integration.helpers import (
 
 def _worker(tmp_path, port: int, *extra: str) -> subprocess.Popen:
     return subprocess.Popen(
-        cli("dfd-worker", "--connect", f"tcp/127.0.0.1:{port}", "--run-id", "test", *extra),
+        cli("dfd-worker", "--connect", f"tcp/127.0.0.1:{port}", "--run-id", "test", "--procs", "1",
+            *extra),
         stdout=(tmp_path / "worker.log").open("w"),
         stderr=subprocess.STDOUT,
         start_new_session=True,
