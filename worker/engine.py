@@ -494,8 +494,9 @@ class Engine:
         np.subtract(obs, self._obs_mean, out=n)
         np.divide(n, self._obs_std, out=n)
         lo, hi = (self._obs_lo, self._obs_hi) if self._clip is None else self._clip
+        clip_into(n, lo, hi, out=n)
         pol = self._policy
-        clip_into(n, lo, hi, out=pol.x, casting="same_kind")  # in float64, stored as float32
+        np.copyto(pol.x, n, casting="same_kind")  # (a clip cast into float32 would buffer)
         pol.forward()
         a = pol.act(self._action_rng, self._explore if self._evaluating else None)
         ended = vec.step(a)

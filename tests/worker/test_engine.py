@@ -311,3 +311,35 @@ def test_evaluation_queue_is_bounded_and_drops_the_oldest(noise):
         assert eng.counters.evals_dropped == 3
         evals = [r for r in run_until(eng, limit + 2) if r.seed is None]
     assert [r.update for r in evals] == list(range(3, limit + 3))
+
+
+def test_the_hot_loop_allocates_no_arrays(noise):
+    """40 lockstep steps of 16 Ant copies (no episode ends, no statistics flush): numpy's own
+    iterator buffers come and go, but nothing the size of an observation block is allocated, and
+    nothing is kept."""
+    import tracemalloc
+
+    from dfd.worker.engine import STAT_BLOCK_STEPS
+
+    kwargs = {"terminate_when_unhealthy": False}
+    probe = gym.make("Ant-v5", **kwargs)
+    spec = PolicySpec.from_spaces("gaussian-mlp", probe.observation_space, probe.action_space)
+    probe.close()
+    eng = Engine(
+        env_id="Ant-v5", env_kwargs=kwargs, spec=spec, noise=noise, sigma=SIGMA, num_envs=16,
+        seed=SEED, max_episode_steps=1000,
+    )  # fmt: skip
+    with eng:
+        eng.set_theta(make_msg(spec))
+        assert eng.step_many(STAT_BLOCK_STEPS + 2) == []  # warm: every buffer exists now
+        tracemalloc.start()
+        try:
+            start, _ = tracemalloc.get_traced_memory()
+            tracemalloc.reset_peak()
+            assert eng.step_many(40) == []
+            end, peak = tracemalloc.get_traced_memory()
+        finally:
+            tracemalloc.stop()
+        block = eng._vec.obs.nbytes  # 16 × 105 float64
+        assert peak - start < block, (peak - start, block)
+        assert end - start < 2048, end - start
