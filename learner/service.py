@@ -121,7 +121,7 @@ class Learner:
         theta = spec.init(rng).astype(np.float32)
         noise = NoiseTable.shared(opts.noise_seed, opts.noise_size)
         incarnation = secrets.randbits(63)
-        cfg = make_run_config(opts, incarnation)
+        cfg = make_run_config(opts, incarnation, noise.digest())
         return cls(
             opts=opts,
             spec=spec,
@@ -358,7 +358,7 @@ class Learner:
         incarnation = secrets.randbits(63)
         while incarnation == state.incarnation:
             incarnation = secrets.randbits(63)
-        cfg = make_run_config(opts, incarnation)
+        cfg = make_run_config(opts, incarnation, noise.digest())
         rng = np.random.default_rng()
         rng.bit_generator.state = json.loads(state.rng_state)
         self = cls(
@@ -396,7 +396,7 @@ class Learner:
         return self
 
 
-def make_run_config(opts: LearnerOptions, incarnation: int) -> RunConfig:
+def make_run_config(opts: LearnerOptions, incarnation: int, noise_digest: str) -> RunConfig:
     return RunConfig(
         run_id=opts.resolved_run_id,
         incarnation=incarnation,
@@ -408,6 +408,7 @@ def make_run_config(opts: LearnerOptions, incarnation: int) -> RunConfig:
         method=opts.method,
         noise_seed=opts.noise_seed,
         noise_size=opts.noise_size,
+        noise_digest=noise_digest,
         eval_episodes=opts.eval_episodes,
         eval_every=opts.eval_every,
         obs_clip=opts.obs_clip,

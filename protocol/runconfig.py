@@ -14,6 +14,7 @@ or out of range raises :class:`ProtocolError`.
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -47,6 +48,9 @@ MAX_STR_LEN = 1024
 MAX_LAYERS = 16
 
 EnvKwarg = int | float | bool | str
+
+
+_DIGEST = re.compile(r"[0-9a-f]{32}")
 
 
 def _require_str(value: Any, what: str, max_len: int = MAX_STR_LEN) -> str:
@@ -126,6 +130,10 @@ class RunConfig:
     """Seed of the shared noise table."""
     noise_size: int
     """Entries of the shared noise table."""
+    noise_digest: str
+    """:meth:`NoiseTable.digest` of the learner's table (32 hex digits). A worker whose own table
+    differs (a corrupt file, or a numpy that draws other streams) must not work for this run:
+    its seeds would name other ε than the learner's."""
     eval_episodes: int
     """Evaluation episodes of θ_u per evaluation (0: none)."""
     eval_every: int
@@ -151,6 +159,11 @@ class RunConfig:
         _require_choice(self.method, "method", METHODS)
         set_(self, "noise_seed", require_int(self.noise_seed, "noise_seed", 0, INT64_MAX))
         set_(self, "noise_size", require_int(self.noise_size, "noise_size", 1, MAX_TABLE_SIZE))
+        _require_str(self.noise_digest, "noise_digest", 32)
+        if not _DIGEST.fullmatch(self.noise_digest):
+            raise ProtocolError(
+                f"noise_digest must be 32 lowercase hex digits, got {self.noise_digest!r}"
+            )
         set_(self, "eval_episodes", require_int(self.eval_episodes, "eval_episodes", 0, 2**20))
         set_(self, "eval_every", require_int(self.eval_every, "eval_every", 1, INT64_MAX))
         set_(self, "obs_clip", require_float(self.obs_clip, "obs_clip", positive=True))

@@ -20,6 +20,8 @@ import threading
 import time
 from dataclasses import dataclass
 
+import numpy as np
+
 from dfd.protocol.codec import ThetaMessage
 from dfd.protocol.keys import Keys
 from dfd.protocol.noise import NoiseTable
@@ -156,6 +158,7 @@ def _work(
     cfg: RunConfig | None = None
     engine: Engine | None = None
     noise: NoiseTable | None = None
+    noise_digest = ""
     theta_inc: int | None = None
     theta_update = -1
     last_obs = last_status = last_send = time.monotonic()
@@ -219,6 +222,15 @@ def _work(
                     cfg.noise_size,
                 ):
                     noise = NoiseTable.shared(cfg.noise_seed, cfg.noise_size)
+                    noise_digest = noise.digest()  # ~0.3 s for 2**26 entries, once per table
+                if noise_digest != cfg.noise_digest:
+                    raise WorkerStopError(
+                        f"this host's noise table {noise.path} is not the learner's (digest "
+                        f"{noise_digest} here, {cfg.noise_digest} there), so seeds would name "
+                        f"other ε: delete the file to have it rebuilt; if they still differ, "
+                        f"this host's numpy ({np.__version__}) draws other random streams than "
+                        f"the learner's"
+                    )
                 engine = _build_engine(cfg, noise, opts, seed)
                 theta_inc, theta_update = msg.incarnation, -1
                 busy_mark = (engine.busy_s, time.monotonic())
@@ -336,9 +348,7 @@ def run(opts: WorkerOptions) -> int:
         return run_worker(opts, stop, 0)
     # spawn, not fork: a fork after a Zenoh session was opened hangs the child
     ctx = mp.get_context("spawn")
-    procs = [
-        ctx.Process(target=_child_main, args=(opts, i), daemon=False) for i in range(n_procs)
-    ]
+    procs = [ctx.Process(target=_child_main, args=(opts, i), daemon=False) for i in range(n_procs)]
     stopping = threading.Event()
 
     def forward(signum, frame) -> None:

@@ -138,3 +138,43 @@ def test_worker_pauses_while_the_learner_is_gone_and_resumes_with_it(tmp_path):
             if p.poll() is None:
                 terminate(p)
         log.close()
+
+
+def test_a_worker_whose_noise_table_differs_refuses_the_run(tmp_path):
+    """The learner's run config carries its table's digest; a worker mapping another table (here
+    a file of the right name and size in its DFD_NOISE_DIR, one entry changed) exits 1 and says
+    why, instead of sending results whose seeds name other ε."""
+    import os
+
+    import numpy as np
+
+    from dfd.protocol.noise import NoiseTable
+
+    port = free_port()
+    opts = learner_options(tmp_path, port, total_timesteps=10**9)
+    noise_dir = tmp_path / "noise"
+    noise_dir.mkdir()
+    good = NoiseTable.shared(opts.noise_seed, opts.noise_size)
+    bad = good.data.copy()
+    bad[12345] += np.float32(1.0)
+    bad.tofile(noise_dir / f"dfd-noise-{opts.noise_seed}-{opts.noise_size}.f32")
+    learner = LearnerThread(opts).start()
+    proc = subprocess.Popen(
+        cli("dfd-worker", "--connect", f"tcp/127.0.0.1:{port}", "--run-id", "test", "--procs", "1",
+            "--wait-s", "60"),
+        stdout=(tmp_path / "worker.log").open("w"),
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+        env={**os.environ, "DFD_NOISE_DIR": str(noise_dir)},
+    )  # fmt: skip
+    try:
+        assert proc.wait(timeout=60) == 1, (tmp_path / "worker.log").read_text()
+    finally:
+        if proc.poll() is None:
+            terminate(proc)
+        learner.stop_event.set()
+        assert learner.join(timeout=60) == 0
+    log = (tmp_path / "worker.log").read_text()
+    assert "noise table" in log and "is not the learner's" in log, log
+    assert good.digest() in log
+    assert not read_summary(tmp_path / "run")["results_by_worker"]
