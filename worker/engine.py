@@ -28,6 +28,7 @@ import logging
 import math
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -354,19 +355,22 @@ class Engine:
                 if entry[1] == 0:
                     self._evals.popleft()
 
-    def step_many(self, max_steps: int) -> list[Result]:
-        """Advance all slots together for up to ``max_steps`` steps.
+    def step_many(self, max_steps: int, until: Callable[[], bool] | None = None) -> list[Result]:
+        """Advance all slots together for up to ``max_steps`` steps; the Results of the episodes
+        that ended.
 
-        Returns the Results of the episodes that ended at the first step where any did, or ``[]``
-        after ``max_steps`` steps with none ending. Slots whose episode ended start their next
-        episode, on the newest θ, at the next step: a caller hands a newer θ in (``set_theta``)
-        between calls.
+        Without ``until`` the call returns at the first step where an episode ended. With it,
+        ``until()`` is asked at each such step and the call goes on while it says False (the
+        worker service asks whether a new θ has arrived or results are due). Either way the slots
+        whose episode ended start their next episode at the next step, on the newest θ the
+        engine holds: a caller hands a newer θ in (``set_theta``) between calls.
         """
         if self._msg is None:
             raise RuntimeError("step_many before set_theta: the engine has no θ to run")
         if self._vec is None:
             raise RuntimeError("step_many after close")
         t0 = time.perf_counter()
+        out: list[Result] = []
         try:
             for _ in range(max_steps):
                 if self._free:
@@ -375,8 +379,10 @@ class Engine:
                     self._free.clear()
                 if self._step():
                     np.logical_or(self._vec.terminated, self._vec.truncated, out=self._done)
-                    return self._finish(np.flatnonzero(self._done).tolist())
-            return []
+                    out += self._finish(np.flatnonzero(self._done).tolist())
+                    if until is None or until():
+                        return out
+            return out
         finally:
             self._busy_s += time.perf_counter() - t0
 

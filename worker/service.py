@@ -42,8 +42,11 @@ RESULTS_EVERY_S = 0.025
 """Results are sent at most this often, the episodes that ended meanwhile in one message (up to
 MAX_BATCH_RECORDS). Measured with py-spy on a Hopper-v5 worker beside its learner on 2 cores: at
 one put per 10 ms the puts took 0.9 % of the worker's time (~90 µs each), and one per episode
-costs more still. The engine still returns at every episode end, so new episodes always start on
-the newest θ received; only the sending waits, at most 25 ms, a fraction of an update's time."""
+costs more still. The engine comes back as soon as a θ arrives, so new episodes always start on
+the newest θ received; only the sending waits, at most 25 ms, and never more than a tenth of the
+time between the learner's updates (RESULTS_PER_UPDATE): a learner that updates every few ms (a
+cheap env, FD's synchronous baseline) would otherwise see every result late by an update."""
+RESULTS_PER_UPDATE = 10
 
 
 class WorkerStopError(Exception):
@@ -161,7 +164,8 @@ def _work(
     noise_digest = ""
     theta_inc: int | None = None
     theta_update = -1
-    last_obs = last_status = last_send = time.monotonic()
+    last_obs = last_status = last_send = last_update_t = time.monotonic()
+    update_s = RESULTS_EVERY_S * RESULTS_PER_UPDATE  # until the learner's pace is known
     busy_mark = (0.0, time.monotonic())
     pending: list[Result] = []  # results not sent yet: at most RESULTS_EVERY_S old
 
@@ -244,18 +248,25 @@ def _work(
                 )
             if msg is not None and msg.update > theta_update:
                 engine.set_theta(msg)
-                theta_update = msg.update
+                if theta_update >= 0:  # the learner's pace: seconds per update, smoothed
+                    per_update = (time.monotonic() - last_update_t) / (msg.update - theta_update)
+                    update_s = 0.8 * update_s + 0.2 * per_update
+                theta_update, last_update_t = msg.update, time.monotonic()
             assert engine is not None and cfg is not None and theta_inc is not None
             if t.ended(theta_inc):
                 log.info("the learner ended run %s", keys.run_id)
                 break
-            results = engine.step_many(STEPS_PER_CALL)
+            # back when a θ arrives (the next episodes start on it) or results are due
+            send_every = min(RESULTS_EVERY_S, update_s / RESULTS_PER_UPDATE)
+            send_at = last_send + send_every
+            results = engine.step_many(
+                STEPS_PER_CALL,
+                lambda at=send_at: t.has_theta() or stop.is_set() or time.monotonic() >= at,
+            )
             counters.episodes += len(results)
             pending += results
             now = time.monotonic()
-            if pending and (
-                now - last_send >= RESULTS_EVERY_S or len(pending) >= MAX_BATCH_RECORDS
-            ):
+            if pending and (now - last_send >= send_every or len(pending) >= MAX_BATCH_RECORDS):
                 send_pending()
                 last_send = now
             if now - last_obs >= cfg.obs_stat_every_s:

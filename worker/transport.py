@@ -113,6 +113,10 @@ class WorkerTransport:
         except (ValueError, AttributeError, UnicodeDecodeError):
             self.bad_control += 1
 
+    def has_theta(self) -> bool:
+        """True if a θ arrived that :meth:`take_theta` has not taken yet (one atomic read)."""
+        return self._theta_payload is not None
+
     def take_theta(self) -> ThetaMessage | None:
         """The newest θ received since the last call, decoded; None if none arrived."""
         if self._theta_payload is None:  # the common case, without the lock (one atomic read)

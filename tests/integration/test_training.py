@@ -9,7 +9,10 @@ shorter run that must still clearly improve on the initial policy.
 The policy is linear (ARS-style) with σ = 0.1: on this 4-parameter-per-action problem the paper's
 σ = 0.02 leaves reward differences buried in reset noise, and some runs stall for 10^5 steps. With
 σ = 0.1, five seeds of DFD each reached 1000 within 1.5·10^5 steps, and five seeds of FD and ES each
-reached 57–1000 (2.5× to 40× their first evaluation) within 6·10^4.
+reached 57–1000 (2.5× to 40× their first evaluation) within 6·10^4. The runs are not repeatable
+(which worker's result comes first is timing), and at those budgets 1 run in 4 fell short of the
+bars (DFD reaching 1000 only at its last evaluation; FD at 1.8× its first): the budgets are
+twice that, and 15 runs of each passed.
 """
 
 from __future__ import annotations
@@ -29,9 +32,9 @@ from tests.integration.helpers import (
 
 CASES = [
     # method, budget (timesteps), required final eval return
-    pytest.param("dfd", 150_000, 500.0, id="dfd"),
-    pytest.param("fd", 60_000, 40.0, id="fd"),
-    pytest.param("es", 60_000, 40.0, id="es"),
+    pytest.param("dfd", 300_000, 500.0, id="dfd"),
+    pytest.param("fd", 120_000, 40.0, id="fd"),
+    pytest.param("es", 120_000, 40.0, id="es"),
 ]
 
 
