@@ -12,7 +12,8 @@ policy (gaussian-mlp 64-64) at its initial θ perturbed with σ = 0.02:
            replayed slot by slot in time order (for Ant with ``mj_rnePostConstraint``);
 * plain    the plain gymnasium loop a one-env worker would run: ``gym.make(env_id)``, one
            ``Policy(θ + σε)`` per episode, ``normalize`` + ``Policy.act`` + ``env.step`` per step;
-* K=...    ``dfd.worker.engine.Engine`` with K envs in lockstep, ``step_many(200)`` in a loop.
+* K=...    ``dfd.worker.engine.Engine`` with K envs in lockstep, ``step_many(200, until)`` in a
+           loop, back every 25 ms as the worker service has it.
 
 Rates are medians over the rounds; ratios to raw are computed within each round, then the median.
 Each variant is divided by raw mj_step on the states it visits itself (the engine's rows by
@@ -212,8 +213,9 @@ def _compare_child(
         for name, eng in engines.items():
             t0, s0, n_res, deadline = clock(), eng.env_steps, 0, clock() + slice_s
             sim0 = sim_time[name][0]
-            while clock() < deadline:
-                n_res += len(eng.step_many(200))
+            while clock() < deadline:  # back every 25 ms, as the service calls it
+                due = clock() + 0.025
+                n_res += len(eng.step_many(200, lambda due=due: clock() >= due))
             steps = eng.env_steps - s0
             rnd[name] = {
                 "rate": steps / (clock() - t0),
@@ -300,7 +302,9 @@ def _worker_child(
     theta, update = msg.theta.copy(), 0
     pending, next_send = [], t0 + RESULTS_EVERY_S
     while True:
-        pending += eng.step_many(200)
+        # back when results are due or a θ is (the service: when one has arrived)
+        due = min(next_send, next_update)
+        pending += eng.step_many(200, lambda due=due: clock() >= due)
         now = clock()
         if pending and now >= next_send:  # one message per RESULTS_EVERY_S, as the service
             encode_results(pending)
