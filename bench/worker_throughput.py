@@ -9,7 +9,8 @@ policy (gaussian-mlp 64-64) at its initial θ perturbed with σ = 0.02:
            with the ``mj_rnePostConstraint`` gymnasium runs after each Ant step (its observation
            reads the contact forces it computes);
 * raw, engine's states   the same, from states the engine (default K) stepped its copies from,
-           replayed slot by slot in time order (for Ant with ``mj_rnePostConstraint``);
+           every few steps over 2000 steps of each slot, replayed slot by slot in time order
+           (for Ant with ``mj_rnePostConstraint``);
 * plain    the plain gymnasium loop a one-env worker would run: ``gym.make(env_id)``, one
            ``Policy(θ + σε)`` per episode, ``normalize`` + ``Policy.act`` + ``env.step`` per step;
 * K=...    ``dfd.worker.engine.Engine`` with K envs in lockstep, ``step_many(200, until)`` in a
@@ -236,26 +237,36 @@ def _compare_child(
     return out
 
 
-def _record_engine_states(eng: Any, n: int) -> Any:
+def _record_engine_states(eng: Any, n: int, span: int = 2000) -> Any:
     """n integration states (with their controls) the engine's K rows were stepped from, slot by
-    slot in time order, as raw mj_step replays a trajectory; None if the env has no fast path."""
+    slot in time order, as raw mj_step replays a trajectory; None if the env has no fast path.
+
+    Every stride-th lockstep step is kept, so that each slot's record spans ``span`` steps (two
+    1000-step episodes) and not just the start of its first episode, which costs less to
+    simulate than the rest for HalfCheetah."""
+    import math
+
     import numpy as np
 
     sims = getattr(eng._vec, "_sims", None)
     if sims is None:
         return None
+    K = eng.num_envs
+    stride = max(1, math.ceil(span * K / n))
     rows: list[Any] = []
-    inner = sims.step
+    inner, calls = sims.step, [0]
 
     def recording(nstep: int) -> None:
-        rows.append(sims.state.copy())
+        if calls[0] % stride == 0:
+            rows.append(sims.state.copy())
+        calls[0] += 1
         inner(nstep)
 
     sims.step = recording
-    while len(rows) * eng.num_envs < n:
+    while len(rows) * K < n:
         eng.step_many(200)
     sims.step = inner
-    per_slot = np.stack(rows, axis=1)  # (K, steps, nstate)
+    per_slot = np.stack(rows, axis=1)  # (K, records, nstate)
     return per_slot.reshape(-1, per_slot.shape[-1])[:n]
 
 
