@@ -291,6 +291,7 @@ class Engine:
         self._clip: tuple[np.float64, np.float64] | None = None  # (lo, hi) if all slots' agree
         self._explore = np.ones((K, 1), bool)  # False on evaluation slots (mean action)
         self._evaluating = False  # some slot runs an evaluation episode
+        self._n_evaluating = 0  # how many
         self._ret = np.zeros(K, np.float64)
         self._done = np.zeros(K, bool)
         self._stat_buf = np.zeros((STAT_BLOCK_STEPS, K, n_obs), np.float64)
@@ -421,6 +422,7 @@ class Engine:
         msg = self._msg
         vec = self._vec
         assert msg is not None and vec is not None
+        was_evaluation = slot.evaluation
         pair, slot.pair = slot.pair, None
         if pair is not None and pair[1] != self._generation:
             self.counters.broken_pairs += 1
@@ -449,8 +451,10 @@ class Engine:
             np.add(alpha, msg.theta, out=alpha)
             self._policy.load(k)
         slot.update = msg.update
-        self._explore[k] = not slot.evaluation
-        self._evaluating = not self._explore.all()
+        if slot.evaluation != was_evaluation:
+            self._explore[k] = not slot.evaluation
+            self._n_evaluating += 1 if slot.evaluation else -1
+            self._evaluating = self._n_evaluating > 0
         if slot.norm is not msg:
             self._obs_mean[k] = msg.obs_mean
             self._obs_std[k] = msg.obs_std

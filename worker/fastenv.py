@@ -96,26 +96,29 @@ class VecEnv:
 
     def reset(self, k: int, seed: int | None = None) -> None:
         """Reset copy k (gymnasium's ``reset(seed=seed)``); its observation goes to ``obs[k]``."""
-        self.obs[k] = self._reset(k, seed)
+        self._reset(k, seed)
         self.terminated[k] = False
         self.truncated[k] = False
+        # a reset only moves _next_limit later, so the old value stays a safe lower bound
         self._t0[k] = self._t
-        self._next_limit = int(self._t0.min()) + self._limit
 
     def step(self, actions: np.ndarray) -> bool:
         """Step every copy with its row of ``actions`` (K, act_dim); True if an episode ended."""
         ended = self._step(actions)
         self._t += 1
         if self._t >= self._next_limit:
-            np.greater_equal(self._t - self._t0, self._limit, out=self.truncated)
-            ended = True
+            self._next_limit = int(self._t0.min()) + self._limit
+            if self._t >= self._next_limit:
+                np.greater_equal(self._t - self._t0, self._limit, out=self.truncated)
+                ended = True
         return ended
 
     def close(self) -> None:
         for env in self._wrapped:
             env.close()
 
-    def _reset(self, k: int, seed: int | None) -> np.ndarray:
+    def _reset(self, k: int, seed: int | None) -> None:
+        """Reset copy k's env and write its first observation into ``obs[k]``."""
         raise NotImplementedError
 
     def _step(self, actions: np.ndarray) -> bool:
@@ -131,10 +134,10 @@ class _GenericVecEnv(VecEnv):
         self._envs = [_strip_inert(env) for env in envs]
         self._env_truncated = np.zeros(self.num_envs, bool)
 
-    def _reset(self, k: int, seed: int | None) -> np.ndarray:
+    def _reset(self, k: int, seed: int | None) -> None:
         self._env_truncated[k] = False
         obs, _ = self._envs[k].reset(seed=seed)
-        return obs
+        self.obs[k] = obs
 
     def _step(self, actions: np.ndarray) -> bool:
         for k, env in enumerate(self._envs):
@@ -303,8 +306,9 @@ class _MujocoVecEnv(VecEnv):
         self.backend = "batch" if isinstance(self._sims, _BatchSims) else "swap"
         self._rngs: list[np.random.Generator | None] = [None] * K
         s = self._sims.state
-        q0 = self._sims.qpos_at
-        self._state_vec = s[:, q0 : q0 + self._nq + self._nv]  # qpos, qvel
+        q0 = self._qpos_at = self._sims.qpos_at
+        self._qvel_at, self._qvel_end = q0 + self._nq, q0 + self._nq + self._nv
+        self._state_vec = s[:, q0 : self._qvel_end]  # qpos, qvel
         self._x = self._x_view()
         self._x_prev = np.zeros(K, np.float64)
         self._ctrl_cost = np.zeros(K, np.float32)
@@ -339,7 +343,7 @@ class _MujocoVecEnv(VecEnv):
         """(K,) the x coordinate the forward reward differentiates: qpos[0] (Ant: the torso's)."""
         return self._sims.qpos[:, 0]
 
-    def _reset(self, k: int, seed: int | None) -> np.ndarray:
+    def _reset(self, k: int, seed: int | None) -> None:
         # MujocoEnv.reset, step by step: seed np_random; mj_resetData; reset_model: qpos and
         # qvel noise (drawn in that order from np_random), set_state (qpos, qvel, mj_forward),
         # _get_obs. The integration state mj_resetData leaves is copied into the row instead:
@@ -349,11 +353,17 @@ class _MujocoVecEnv(VecEnv):
             self._rngs[k] = gym.utils.seeding.np_random(seed)[0]
         rng, scale = self._rngs[k], self._noise_scale
         sims = self._sims
-        sims.state[k] = self._reset_state
-        sims.qpos[k] = self._init_qpos + rng.uniform(low=-scale, high=scale, size=self._nq)
-        sims.qvel[k] = self._init_qvel + self._qvel_noise(rng, scale)
+        row = sims.state[k]
+        row[:] = self._reset_state
+        np.add(
+            self._init_qpos,
+            rng.uniform(low=-scale, high=scale, size=self._nq),
+            out=row[self._qpos_at : self._qvel_at],
+        )
+        np.add(
+            self._init_qvel, self._qvel_noise(rng, scale), out=row[self._qvel_at : self._qvel_end]
+        )
         self._write_obs(slice(k, k + 1))
-        return self.obs[k]
 
     def close(self) -> None:
         super().close()
@@ -538,14 +548,13 @@ class _AntVecEnv(_MujocoVecEnv):
     def _x_view(self) -> np.ndarray:
         return self._sims.out["xpos"][:, 3 * self._body]
 
-    def _reset(self, k: int, seed: int | None) -> np.ndarray:
-        obs = super()._reset(k, seed)
+    def _reset(self, k: int, seed: int | None) -> None:
+        super()._reset(k, seed)
         # the next step's x_before is the torso's position at the reset state, which
         # set_state's mj_forward computes (mj_kinematics is the part of it that does)
         sims = self._sims
         assert isinstance(sims, _SwapSims)
         sims.kinematics(k)
-        return obs
 
     def _qvel_noise(self, rng: np.random.Generator, scale: float) -> np.ndarray:
         return scale * rng.standard_normal(self._nv)
