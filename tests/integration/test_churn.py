@@ -32,7 +32,6 @@ from tests.integration.helpers import (
 )
 
 ENV = "InvertedPendulum-v5"
-NOISE_SIZE = 4_194_304
 RUN_ID = "churn"
 MIN_GAP_S = 1.0
 
@@ -46,8 +45,6 @@ def _learner_cmd(run_dir: Path, port: int, budget: int) -> list[str]:
 def _worker_cmd(port: int) -> list[str]:
     return worker_cmd(f"tcp/127.0.0.1:{port}", RUN_ID, envs=1)
 
-
-_spawn = spawn
 
 
 def _rows(run_dir: Path) -> list[dict]:
@@ -65,13 +62,13 @@ def run_churn(
     run_dir = tmp_path / "run"
     log_dir = tmp_path / "logs"
     log_dir.mkdir()
-    learner = _spawn(_learner_cmd(run_dir, port, budget), log_dir / "learner.log")
+    learner = spawn(_learner_cmd(run_dir, port, budget), log_dir / "learner.log")
     alive: list[subprocess.Popen] = []
     started: list[subprocess.Popen] = []
     events: list[tuple[float, str, int]] = []  # (time, "kill" | "start", pid)
 
     def start() -> None:
-        p = _spawn(_worker_cmd(port), log_dir / f"worker-{len(started)}.log")
+        p = spawn(_worker_cmd(port), log_dir / f"worker-{len(started)}.log")
         alive.append(p)
         started.append(p)
         events.append((time.monotonic(), "start", p.pid))

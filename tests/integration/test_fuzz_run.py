@@ -45,6 +45,7 @@ from dfd.protocol.runconfig import RunConfig, decode_run_config
 from dfd.protocol.status import WorkerStatus, decode_status, encode_status
 from dfd.protocol.zenoh_config import build_config
 from tests.integration.helpers import (
+    SMALL_NOISE,
     free_port,
     learner_cmd,
     read_metrics,
@@ -56,7 +57,6 @@ from tests.integration.helpers import (
 RUN_ID = "fuzz"
 ENV = "InvertedPendulum-v5"
 OBS_DIM, ACT_DIM, MAX_EPISODE_STEPS = 4, 1, 1000
-NOISE_SIZE = 4_194_304
 FUTURE_UPDATE = 10**9
 """Updates from here on are in every learner's future in a test run (it makes < 10^4 updates)."""
 INT64_MAX = 2**63 - 1
@@ -128,7 +128,7 @@ class Classifier:
             return "bad_length"
         if r.seed is not None:
             offset, _sign = split_seed(r.seed)
-            if not 0 <= offset <= NOISE_SIZE - self.d:
+            if not 0 <= offset <= SMALL_NOISE - self.d:
                 return "bad_seed"
         if r.update >= FUTURE_UPDATE:
             return "future_update"
@@ -179,11 +179,11 @@ class Fuzzer:
         return self.rng.choice([0.0, -0.0, 1e308, -1e308, 5e-324])
 
     def _good_seed(self) -> int:
-        offset = self.rng.randint(0, NOISE_SIZE - self.d)
+        offset = self.rng.randint(0, SMALL_NOISE - self.d)
         return offset if self.rng.random() < 0.5 else -(offset + 1)
 
     def _bad_seed(self) -> int:
-        offset = self._int(NOISE_SIZE - self.d + 1, INT64_MAX)
+        offset = self._int(SMALL_NOISE - self.d + 1, INT64_MAX)
         return offset if self.rng.random() < 0.5 or offset == INT64_MAX else -(offset + 1)
 
     def invalid_record(self) -> Result:
@@ -608,7 +608,7 @@ def test_classifier_agrees_with_a_learner_on_every_kind_of_payload():
     from dfd.learner.service import Learner
 
     opts = LearnerOptions(
-        env=ENV, run_id=RUN_ID, policy="linear", noise_size=NOISE_SIZE, batch_size=20
+        env=ENV, run_id=RUN_ID, policy="linear", noise_size=SMALL_NOISE, batch_size=20
     ).validate()
     learner = Learner.create(opts, OBS_DIM, ACT_DIM, MAX_EPISODE_STEPS)
     keys = Keys(RUN_ID)

@@ -31,7 +31,6 @@ from tests.netns import Host, NetnsLab, netns_unavailable_reason
 pytestmark = [pytest.mark.netns, pytest.mark.slow]
 
 ENV = "InvertedPendulum-v5"
-NOISE_SIZE = 4_194_304
 RUN_ID = "linkloss"
 PORT = 7447  # inside the lab's own namespaces
 CUT_S = 15.0

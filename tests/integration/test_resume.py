@@ -42,6 +42,7 @@ from dfd.protocol.records import Result, decode_results, encode_results, signed_
 from dfd.protocol.runconfig import decode_run_config
 from dfd.protocol.zenoh_config import build_config
 from tests.integration.helpers import (
+    SMALL_NOISE,
     free_port,
     learner_cmd,
     read_metrics,
@@ -53,7 +54,6 @@ from tests.integration.helpers import (
 
 ENV = "InvertedPendulum-v5"
 OBS_DIM, ACT_DIM, MAX_EPISODE_STEPS = 4, 1, 1000
-NOISE_SIZE = 4_194_304
 RUN_ID = "resume"
 
 
@@ -78,7 +78,7 @@ def test_a_resumed_learner_is_exact_and_rejects_the_old_incarnation(tmp_path):
         env=ENV,
         run_id=RUN_ID,
         policy="linear",
-        noise_size=NOISE_SIZE,
+        noise_size=SMALL_NOISE,
         batch_size=8,
         max_staleness=10,
         seed=4,
@@ -196,8 +196,6 @@ def _worker_cmd(port: int, seed: int) -> list[str]:
     return worker_cmd(f"tcp/127.0.0.1:{port}", RUN_ID, envs=2, seed=seed)
 
 
-_spawn = spawn
-
 
 def _rows(run_dir: Path) -> list[dict]:
     if not (run_dir / "metrics.jsonl").exists():
@@ -219,9 +217,9 @@ def run_kill_and_resume(tmp_path: Path, budget: int = 400_000, replay_n: int = 2
     procs: list[subprocess.Popen] = []
     observer = None
     try:
-        procs.append(_spawn(_learner_cmd(run_dir, port, budget), learner_log))
+        procs.append(spawn(_learner_cmd(run_dir, port, budget), learner_log))
         observer = Observer(port, keys)
-        workers = [_spawn(_worker_cmd(port, 10 * i), tmp_path / f"worker{i}.log") for i in range(2)]
+        workers = [spawn(_worker_cmd(port, 10 * i), tmp_path / f"worker{i}.log") for i in range(2)]
         procs += workers
         old_inc = None
         deadline = time.monotonic() + 60
@@ -245,7 +243,7 @@ def run_kill_and_resume(tmp_path: Path, budget: int = 400_000, replay_n: int = 2
         replay = (redone or old_msgs)[-replay_n:]
         assert replay, "no pre-crash result was seen"
 
-        procs[0] = _spawn(_learner_cmd(run_dir, port, budget, "--resume"), learner_log)
+        procs[0] = spawn(_learner_cmd(run_dir, port, budget, "--resume"), learner_log)
         new_inc = None
         deadline = time.monotonic() + 90
         while new_inc in (None, old_inc) and time.monotonic() < deadline:

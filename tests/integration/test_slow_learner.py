@@ -43,7 +43,6 @@ from tests.integration.helpers import (
 )
 
 ENV = "InvertedPendulum-v5"
-NOISE_SIZE = 4_194_304
 RUN_ID = "slow"
 STOP_S = 8.0
 RSS_GROWTH_LIMIT = 64 * 2**20
@@ -61,8 +60,6 @@ def _learner_cmd(run_dir: Path, port: int, budget: int, *policy: str) -> list[st
 def _worker_cmd(port: int, seed: int) -> list[str]:
     return worker_cmd(f"tcp/127.0.0.1:{port}", RUN_ID, envs=2, seed=seed)
 
-
-_spawn = spawn
 
 
 def _rows(run_dir: Path) -> list[dict]:
@@ -155,8 +152,8 @@ def run_slow_learner(tmp_path: Path, stop_s: float = STOP_S, budget: int = 1_500
     port = free_port()
     run_dir = tmp_path / "run"
     keys = Keys(RUN_ID)
-    learner = _spawn(_learner_cmd(run_dir, port, budget), tmp_path / "learner.log")
-    workers = [_spawn(_worker_cmd(port, 10 * i), tmp_path / f"worker{i}.log") for i in range(3)]
+    learner = spawn(_learner_cmd(run_dir, port, budget), tmp_path / "learner.log")
+    workers = [spawn(_worker_cmd(port, 10 * i), tmp_path / f"worker{i}.log") for i in range(3)]
     fast = None
     rss: list[dict[str, int]] = []
     try:
@@ -281,8 +278,8 @@ def run_stopped_worker(tmp_path: Path, stop_s: float = STOP_S) -> dict:
     learner is stopped with SIGINT a few updates after SIGCONT."""
     port = free_port()
     run_dir = tmp_path / "run"
-    learner = _spawn(_learner_cmd(run_dir, port, 10**9, *BIG_POLICY), tmp_path / "learner.log")
-    workers = [_spawn(_worker_cmd(port, 10 * i), tmp_path / f"worker{i}.log") for i in range(2)]
+    learner = spawn(_learner_cmd(run_dir, port, 10**9, *BIG_POLICY), tmp_path / "learner.log")
+    workers = [spawn(_worker_cmd(port, 10 * i), tmp_path / f"worker{i}.log") for i in range(2)]
     stopped = workers[1]
     try:
         assert wait_for(
