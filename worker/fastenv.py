@@ -268,14 +268,6 @@ class _SwapSims(_Sims):
             dst[:] = src
 
 
-def _batch_available() -> bool:
-    try:
-        from mujoco.batch import Batch  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
 class _MujocoVecEnv(VecEnv):
     """Common part of the MuJoCo fast paths.
 
@@ -327,16 +319,15 @@ class _MujocoVecEnv(VecEnv):
         s[:] = self._reset_state
 
     def _make_sims(self, model: mujoco.MjModel, num: int, backend: str | None) -> _Sims:
-        if backend not in (None, "batch", "swap"):
-            raise ValueError(f"backend must be 'batch', 'swap' or None, got {backend!r}")
-        if backend == "swap" or (backend is None and not _batch_available()):
+        if backend == "swap":
             return _SwapSims(model, num)
         try:
             return _BatchSims(model, num)
-        except (TypeError, AttributeError, RuntimeError):
+        except (ImportError, TypeError, AttributeError, RuntimeError):
             if backend == "batch":
                 raise
-            # a mujoco.batch unlike the one this was written for: the Python loop is exact too
+            # no mujoco.batch, or one unlike the one this was written for: the Python loop is
+            # exact too
             return _SwapSims(model, num)
 
     def _x_view(self) -> np.ndarray:
