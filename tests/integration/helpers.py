@@ -107,7 +107,10 @@ def worker_options(port: int, **kw) -> WorkerOptions:
 
 def read_metrics(run_dir: Path) -> list[dict]:
     path = run_dir / "metrics.jsonl"
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    text = path.read_text()
+    if not text.endswith("\n"):  # the learner is writing the last line: read up to it
+        text = text[: text.rfind("\n") + 1]
+    return [json.loads(line) for line in text.splitlines() if line.strip()]
 
 
 def read_summary(run_dir: Path) -> dict:
