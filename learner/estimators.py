@@ -47,6 +47,9 @@ if TYPE_CHECKING:
     from dfd.learner.batcher import ThetaWindow
 
 METHODS = ("dfd", "fd", "es")
+REFERENCES = ("paper", "cohort")
+"""What R̃_i is compared with: "paper" — R̃_ref, the estimate of R(θ_u) (below); "cohort" — the
+mean standardized reward of the batch's results evaluated on the same θ_{u_i}."""
 
 # R(θ_u) is taken from the perturbations of θ_u when they are at least this share of the batch
 # (paper appendix, eq. average_calculation); a Fraction so that e.g. 3 of 15 compares exactly.
@@ -141,6 +144,7 @@ def estimate(
     window: ThetaWindow,
     noise: NoiseSource,
     sigma: float,
+    reference: str = "paper",
 ) -> Estimate:
     """Estimate ∇R(θ_u) from a batch of results with the given method (one of METHODS).
 
@@ -151,6 +155,8 @@ def estimate(
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
+    if reference not in REFERENCES:
+        raise ValueError(f"unknown reference {reference!r}; expected one of {REFERENCES}")
     theta_u = np.asarray(theta_u)
     if theta_u.ndim != 1 or theta_u.dtype != np.float32:
         raise ValueError(
@@ -244,10 +250,16 @@ def estimate(
         centered_n = np.zeros(n)
     else:
         standardized_n = (reward_n - reward_mean) / reward_std
-        if Fraction(n_current, n) >= REF_MIN_FRACTION:
+        if reference == "cohort":
+            # each θ_{u_i}'s results centred on their own mean: no contrast between cohorts
+            groups, inverse, sizes = np.unique(update_n, return_inverse=True, return_counts=True)
+            sums = np.bincount(inverse, weights=standardized_n, minlength=groups.size)
+            centered_n = standardized_n - (sums / sizes)[inverse]
+        elif Fraction(n_current, n) >= REF_MIN_FRACTION:
             r_ref = float(standardized_n[current].mean())
             r_ref_from_current = True
-        centered_n = standardized_n - r_ref
+        if reference != "cohort":
+            centered_n = standardized_n - r_ref
 
     theta_u64 = theta_u.astype(np.float64)
     grad = np.zeros(d)

@@ -18,6 +18,8 @@ from pathlib import Path
 from typing import Any
 
 from dfd.learner.batcher import DEFAULT_MAX_STALENESS
+from dfd.learner.estimators import REFERENCES
+from dfd.protocol.policy import INIT_SCHEMES
 
 METHODS = ("dfd", "fd", "es")
 OPTIMIZERS = ("adam", "sgd")
@@ -43,6 +45,8 @@ class LearnerOptions:
     """Results per update (N); for es this is N evaluations, i.e. N/2 antithetic pairs."""
     sigma: float = 0.02
     """Perturbation scale σ: workers evaluate θ + σε."""
+    reference: str = "paper"
+    """dfd's baseline for R̃_i: paper (R̃_ref, estimating R(θ_u)) or cohort (same-θ_{u_i} mean)."""
     lr: float = 0.01
     """Learning rate of the optimizer."""
     optimizer: str = "adam"
@@ -53,6 +57,8 @@ class LearnerOptions:
     """Policy: gaussian-mlp (the paper's), mlp (deterministic) or linear (ARS-style)."""
     hidden: tuple[int, ...] = (64, 64)
     """Hidden layer sizes, comma separated (e.g. 64,64); ignored by the linear policy."""
+    init: str = "normc"
+    """θ_0: normc (unit-norm weight columns, output layer 0.01, zero biases) or uniform."""
     eval_episodes: int = 10
     """Episodes of the unperturbed mean policy per evaluation (0 disables evaluation)."""
     eval_every: int = 5
@@ -135,6 +141,14 @@ class LearnerOptions:
         need(
             self.policy in POLICIES,
             f"--policy must be one of {', '.join(POLICIES)}, not {self.policy!r}",
+        )
+        need(
+            self.reference in REFERENCES,
+            f"--reference must be one of {', '.join(REFERENCES)}, not {self.reference!r}",
+        )
+        need(
+            self.init in INIT_SCHEMES,
+            f"--init must be one of {', '.join(INIT_SCHEMES)}, not {self.init!r}",
         )
         need(self.mode in ("peer", "client"), f"--mode must be peer or client, not {self.mode!r}")
         need(self.progress in ("auto", "bar", "log"), "--progress must be auto, bar or log")

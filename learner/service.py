@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from dfd.learner.batcher import Batcher, EvalTracker, ThetaWindow, Verdict
+from dfd.learner.diagnostics import batch_diagnostics
 from dfd.learner.estimators import estimate
 from dfd.learner.optim import make_optimizer
 from dfd.learner.options import LearnerOptions
@@ -118,7 +119,7 @@ class Learner:
     def create(cls, opts: LearnerOptions, obs_dim: int, act_dim: int, max_episode_steps):
         spec = PolicySpec(opts.policy, obs_dim, act_dim, tuple(opts.hidden))
         rng = np.random.default_rng(opts.seed)
-        theta = spec.init(rng).astype(np.float32)
+        theta = spec.init(rng, opts.init).astype(np.float32)
         noise = NoiseTable.shared(opts.noise_seed, opts.noise_size)
         incarnation = secrets.randbits(63)
         cfg = make_run_config(opts, incarnation, noise.digest())
@@ -249,6 +250,7 @@ class Learner:
             window=self.window,
             noise=self.noise,
             sigma=self.opts.sigma,
+            reference=self.opts.reference,
         )
         delta = self.optimizer.step(est.grad)
         self.theta = (self.theta.astype(np.float64) + delta).astype(np.float32)
@@ -263,14 +265,9 @@ class Learner:
         for u in [u for u in self.update_timesteps if u < self.update - 10_000]:
             del self.update_timesteps[u]
         self.last_estimate = est
-        rewards = np.array([r.reward for r in batch], dtype=np.float64)
         return {
-            "batch_return_mean": float(rewards.mean()) if rewards.size else None,
-            "batch_return_max": float(rewards.max()) if rewards.size else None,
-            "batch_length_mean": float(np.mean([r.length for r in batch])) if batch else None,
-            "delayed_fraction": float(est.delayed_fraction),
-            "mean_staleness": float(est.mean_staleness),
-            "grad_norm": float(np.linalg.norm(est.grad)),
+            "batch_size": len(batch),
+            **batch_diagnostics(batch, est, self.window, self.update - 1, self.opts.sigma),
         }
 
     def eval_quota(self, workers: int) -> int:
@@ -312,6 +309,51 @@ class Learner:
         if not tail:
             tail = [self.eval_history[-1][2]]
         return float(np.mean(tail))
+
+    # ------------------------------------------------------------------ run directory rows
+    def metrics_row(
+        self,
+        fields: dict,
+        wall_s: float,
+        pending_eval: tuple[int, float] | None,
+        workers: int,
+        now: float,
+    ) -> dict:
+        """The metrics.jsonl line of the update just made (`fields` from `step`)."""
+        return {
+            "update": self.update,
+            "timesteps": self.batcher.budget_timesteps,
+            "wall_s": round(wall_s, 3),
+            "eval_return": pending_eval[1] if pending_eval else None,
+            "eval_update": pending_eval[0] if pending_eval else None,
+            **fields,
+            "discarded": self.batcher.discarded_total,
+            "rejected": sum(self.rejected.values()),
+            "workers": workers,
+            **self.worker_figures(now),
+        }
+
+    def summary(self, wall_s: float, stop_reason: str) -> dict:
+        """summary.json's contents at the end of a run."""
+        timesteps = self.batcher.budget_timesteps
+        return {
+            "env": self.opts.env,
+            "method": self.opts.method,
+            "seed": self.opts.seed,
+            "run_id": self.run_config.run_id,
+            "timesteps": timesteps,
+            "updates": self.update,
+            "wall_s": round(wall_s, 3),
+            "env_steps_per_s": timesteps / wall_s if wall_s > 0 else 0.0,
+            "final_eval_return": self.final_eval_return(),
+            "discarded": self.batcher.discarded_total,
+            "rejected": sum(self.rejected.values()),
+            "rejected_by_reason": dict(self.rejected),
+            "results_by_worker": dict(self.results_by_worker),
+            "worker_status": self.worker_table(),
+            "stop_reason": stop_reason,
+            "completed": self.budget_left <= 0,
+        }
 
     # ------------------------------------------------------------------ persistence
     def to_state(self, wall_s: float) -> LearnerState:
@@ -394,6 +436,13 @@ class Learner:
             m, s = extra["obs_snapshot"]
             self.obs_snapshot = (np.array(m, np.float32), np.array(s, np.float32))
         return self
+
+
+def write_summary(run_dir: Path, summary: dict) -> None:
+    """Write RUN_DIR/summary.json atomically."""
+    tmp = run_dir / (SUMMARY + ".tmp")
+    tmp.write_text(json.dumps(summary, indent=2) + "\n")
+    os.replace(tmp, run_dir / SUMMARY)
 
 
 def make_run_config(opts: LearnerOptions, incarnation: int, noise_digest: str) -> RunConfig:
@@ -570,18 +619,7 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
                 transport.publish_theta(encode_theta(learner.theta_message(workers)))
                 last_theta_t = time.monotonic()
                 wall = learner.wall_s_before + time.monotonic() - t0
-                row = {
-                    "update": learner.update,
-                    "timesteps": learner.batcher.budget_timesteps,
-                    "wall_s": round(wall, 3),
-                    "eval_return": pending_eval[1] if pending_eval else None,
-                    "eval_update": pending_eval[0] if pending_eval else None,
-                    **fields,
-                    "discarded": learner.batcher.discarded_total,
-                    "rejected": sum(learner.rejected.values()),
-                    "workers": workers,
-                    **learner.worker_figures(time.monotonic()),
-                }
+                row = learner.metrics_row(fields, wall, pending_eval, workers, time.monotonic())
                 pending_eval = None
                 metrics.write(json.dumps(row) + "\n")
                 progress.show(row)
@@ -606,27 +644,8 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
                 + "\n"
             )
     save_state(run_dir / CHECKPOINT, learner.to_state(wall))
-    summary = {
-        "env": opts.env,
-        "method": opts.method,
-        "seed": opts.seed,
-        "run_id": learner.run_config.run_id,
-        "timesteps": learner.batcher.budget_timesteps,
-        "updates": learner.update,
-        "wall_s": round(wall, 3),
-        "env_steps_per_s": learner.batcher.budget_timesteps / wall if wall > 0 else 0.0,
-        "final_eval_return": learner.final_eval_return(),
-        "discarded": learner.batcher.discarded_total,
-        "rejected": sum(learner.rejected.values()),
-        "rejected_by_reason": dict(learner.rejected),
-        "results_by_worker": dict(learner.results_by_worker),
-        "worker_status": learner.worker_table(),
-        "stop_reason": stop.reason,
-        "completed": learner.budget_left <= 0,
-    }
-    tmp = run_dir / (SUMMARY + ".tmp")
-    tmp.write_text(json.dumps(summary, indent=2) + "\n")
-    os.replace(tmp, run_dir / SUMMARY)
+    summary = learner.summary(wall, stop.reason)
+    write_summary(run_dir, summary)
     log.info(
         "run %s ended (%s): %d updates, %d timesteps, %.0f env steps/s, final eval %s",
         learner.run_config.run_id,

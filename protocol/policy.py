@@ -28,6 +28,7 @@ import numpy as np
 from dfd.protocol.errors import ProtocolError, require_int
 
 __all__ = [
+    "INIT_SCHEMES",
     "KINDS",
     "MAX_LAYER_WIDTH",
     "MAX_OBS_DIM",
@@ -47,6 +48,7 @@ MAX_PARAMS = 2**21
 largest θ message fits in the smallest Zenoh ``max_message_size`` dfd's transport accepts
 (``zenoh_config.MIN_RX_MESSAGE_BYTES``); Zenoh drops larger messages silently."""
 OUTPUT_INIT_SCALE = 0.01
+INIT_SCHEMES = ("normc", "uniform")
 
 
 @dataclass(frozen=True)
@@ -148,17 +150,29 @@ class PolicySpec:
             layers.append((theta[w].reshape(fan_in, fan_out), None if b is None else theta[b]))
         return layers
 
-    def init(self, rng: np.random.Generator) -> np.ndarray:
-        """θ_0 as float32 (d,): normc weights (output layer scaled to 0.01), zero biases.
+    def init(self, rng: np.random.Generator, scheme: str = "normc") -> np.ndarray:
+        """θ_0 as float32 (d,), drawn layer by layer, input to output.
 
-        "linear" starts at zero (ARS). Weights are drawn layer by layer, input to output, as one
-        ``rng.standard_normal((fan_in, fan_out))`` each.
+        ``"normc"``: each weight column scaled to norm 1 (the output layer's to 0.01), biases 0,
+        from one ``rng.standard_normal((fan_in, fan_out))`` per layer. ``"uniform"``: weights and
+        biases U(−1/√fan_in, 1/√fan_in), one ``rng.uniform`` per W then per b (the default of most
+        deep-learning libraries' dense layers). "linear" starts at zero (ARS) whatever the scheme.
         """
+        if scheme not in INIT_SCHEMES:
+            raise ProtocolError(
+                f"init scheme must be one of {', '.join(INIT_SCHEMES)}; got {scheme!r}"
+            )
         theta = np.zeros(self.num_params, dtype=np.float32)
         if self.kind == "linear":
             return theta
         layers = self.unflatten(theta)
-        for i, (W, _b) in enumerate(layers):
+        for i, (W, b) in enumerate(layers):
+            if scheme == "uniform":
+                bound = 1.0 / np.sqrt(W.shape[0])
+                W[...] = rng.uniform(-bound, bound, W.shape)
+                if b is not None:
+                    b[...] = rng.uniform(-bound, bound, b.shape)
+                continue
             scale = OUTPUT_INIT_SCALE if i == len(layers) - 1 else 1.0
             w = rng.standard_normal(W.shape)
             w *= scale / np.sqrt(np.square(w).sum(axis=0, keepdims=True))

@@ -1,0 +1,1 @@
+"""Tools that need both sides: the virtual-time cluster (learner and engine together)."""

@@ -1,0 +1,453 @@
+"""A virtual-time cluster: the real learner and the real rollout engine on one core, virtual time.
+
+W workers × K lockstep envs are simulated by W real :class:`~dfd.worker.engine.Engine` objects
+(the same envs, policies, noise table and random streams as `dfd-worker`) and one real
+:class:`~dfd.learner.service.Learner` (batcher, estimator, optimizer, θ window, normalizer,
+evaluation bookkeeping). Only time is simulated: each worker's lockstep step takes
+``cost.step_s(K) × speed_w`` virtual seconds, every message takes ``cost.latency_s``, and each
+update occupies the learner for ``cost.update_s(N)``. Events run in virtual-time order (a
+discrete-event simulation), so the learner sees results in the order a cluster of that speed would
+deliver them, and each worker starts its episodes on the newest θ that would have reached it.
+
+What is modelled as in the services (learner/service.py, worker/service.py):
+- a worker adopts the newest θ that arrived before its next step; slots whose episode ended start
+  the next one on it (the engine's own rule);
+- results leave a worker at most every ``min(25 ms, a tenth of its estimate of the time between
+  updates)``, the worker service's rule, together in one message; observation statistics every
+  ``obs_stat_every_s``, status (busy, envs) every 2 s;
+- the learner takes in every message that arrived before it is free, then updates while a batch
+  is ready, exactly the order of its loop; θ_{u+1} leaves it ``update_s`` after the batch was taken;
+- evaluation episodes run on the workers, as the θ message's ``eval_quota`` asks. One deliberate
+  difference: the service asks every worker process for at least one evaluation episode, which at
+  hundreds of workers would make evaluation the cluster's main work; here the quota goes to just
+  enough workers (rotating) to run ``eval_episodes``. With W ≤ eval_episodes the two agree.
+
+Not modelled: CPU contention between the learner and workers on one host (give ``step_s`` as
+measured beside the learner to match such a run), message loss, worker churn.
+
+Deterministic: for the same options and cost model the run directory's metrics are identical
+(the physical seconds it took are reported apart, in summary.json ``sim.physical_s``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import heapq
+import json
+import logging
+import math
+import time
+from bisect import bisect_right
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dfd.learner.options import LearnerOptions
+from dfd.learner.service import (
+    CHECKPOINT,
+    CONFIG,
+    METRICS,
+    Learner,
+    _env_facts,
+    write_summary,
+)
+from dfd.learner.state import save_state
+from dfd.protocol.codec import ThetaMessage, encode_theta
+from dfd.protocol.noise import NoiseTable
+from dfd.protocol.policy import PolicySpec
+from dfd.protocol.records import Result
+from dfd.protocol.status import WorkerStatus, encode_status
+from dfd.worker.engine import Engine, default_envs_per_proc
+
+log = logging.getLogger(__name__)
+
+RESULTS_EVERY_S = 0.025
+"""The worker service's longest wait before results are sent (worker/service.py)."""
+RESULTS_PER_UPDATE = 10
+STATUS_EVERY_S = 2.0
+
+
+@dataclass(frozen=True)
+class CostModel:
+    """Virtual durations. All in seconds."""
+
+    step_s_by_k: dict[int, float]
+    """One lockstep step of K envs (all K advance one env step), for the K measured or given."""
+    update_base_s: float = 0.5e-3
+    """Learner time per update, fixed part (optimizer, θ encode and publish, metrics)."""
+    update_per_result_s: float = 20e-6
+    """Learner time per result in the batch (ingest, ε gather, estimator)."""
+    latency_s: float = 1e-3
+    """One-way message latency, learner ↔ worker."""
+    speed_spread: float = 0.1
+    """σ of log worker speed: worker w's steps take step_s × exp(σ z_w), z_w ~ N(0, 1)."""
+
+    def step_s(self, k: int) -> float:
+        if k in self.step_s_by_k:
+            return self.step_s_by_k[k]
+        # per-env cost interpolated in K between the nearest measured K (log-linear)
+        ks = sorted(self.step_s_by_k)
+        if not ks:
+            raise ValueError("the cost model has no step cost")
+        per_env = {q: self.step_s_by_k[q] / q for q in ks}
+        if k <= ks[0]:
+            return per_env[ks[0]] * k
+        if k >= ks[-1]:
+            return per_env[ks[-1]] * k
+        i = bisect_right(ks, k)
+        lo, hi = ks[i - 1], ks[i]
+        f = (math.log(k) - math.log(lo)) / (math.log(hi) - math.log(lo))
+        return k * math.exp((1 - f) * math.log(per_env[lo]) + f * math.log(per_env[hi]))
+
+    def update_s(self, n: int) -> float:
+        return self.update_base_s + self.update_per_result_s * n
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["step_s_by_k"] = {str(k): v for k, v in self.step_s_by_k.items()}
+        return d
+
+
+@dataclass(frozen=True)
+class SimOptions:
+    learner: LearnerOptions
+    workers: int = 2
+    """Simulated worker processes W."""
+    envs_per_worker: int = 0
+    """Lockstep envs K per worker (0: the worker's default for the env)."""
+    cost: CostModel | None = None
+    """Virtual durations; None: measured on this machine when the run starts (`calibrate`)."""
+    max_virtual_s: float = float("inf")
+    """Stop when virtual time passes this, budget or not."""
+
+    @property
+    def k(self) -> int:
+        return self.envs_per_worker or default_envs_per_proc(self.learner.env)
+
+
+# ====================================================================== calibration
+
+
+def measure_step_s(
+    env_id: str,
+    k: int,
+    policy: str = "gaussian-mlp",
+    hidden=(64, 64),
+    seconds: float = 1.0,
+    seed: int = 0,
+) -> float:
+    """Seconds per lockstep step of `k` envs of the real engine at an initial θ, on this machine."""
+    import gymnasium as gym
+
+    env = gym.make(env_id)
+    try:
+        spec = PolicySpec.from_spaces(policy, env.observation_space, env.action_space, hidden)
+    finally:
+        env.close()
+    noise = NoiseTable.shared()
+    theta = spec.init(np.random.default_rng(seed)).astype(np.float32)
+    msg = ThetaMessage(
+        incarnation=1,
+        update=0,
+        theta=theta,
+        obs_mean=np.zeros(spec.obs_dim, np.float32),
+        obs_std=np.ones(spec.obs_dim, np.float32),
+        obs_clip=5.0,
+        eval_quota=0,
+    )
+    with Engine(
+        env_id=env_id, env_kwargs={}, spec=spec, noise=noise, sigma=0.02, num_envs=k, seed=seed
+    ) as engine:
+        engine.set_theta(msg)
+        engine.step_many(200, lambda: False)  # warm up
+        best = float("inf")
+        for _ in range(3):  # the fastest of three slices: the least disturbed by other load
+            steps = max(50, int(seconds / 3 / (k * 60e-6)))
+            t0 = time.perf_counter()
+            engine.step_many(steps, lambda: False)
+            best = min(best, (time.perf_counter() - t0) / steps)
+    return best
+
+
+def measure_update_s(
+    opts: LearnerOptions, n_values=(40, 400), repeats: int = 15
+) -> tuple[float, float]:
+    """(fixed, per-result) seconds of a real update (estimate, optimizer, θ encode) by a fit."""
+    obs_dim, act_dim, max_steps = _env_facts(opts.env)
+    out = []
+    for n in n_values:
+        o = dataclasses.replace(opts, batch_size=n, eval_episodes=0)
+        learner = Learner.create(o, obs_dim, act_dim, max_steps)
+        rng = np.random.default_rng(0)
+        d = learner.spec.num_params
+        times = []
+        for _ in range(repeats):
+            for _i in range(n):
+                off = learner.noise.sample_offset(rng, d)
+                learner.ingest_result(Result(float(rng.normal()), off, 10, learner.update))
+            t0 = time.perf_counter()
+            learner.step()
+            encode_theta(learner.theta_message(1))
+            times.append(time.perf_counter() - t0)
+        out.append((n, float(np.median(times))))
+    (n0, t0_), (n1, t1_) = out
+    per = max(0.0, (t1_ - t0_) / (n1 - n0))
+    return max(0.0, t0_ - per * n0), per
+
+
+def calibrate(opts: SimOptions, ks: tuple[int, ...] | None = None, **cost_kw) -> CostModel:
+    """A cost model measured on this machine: step cost for K (and the K given), update cost."""
+    lo = opts.learner
+    ks = tuple(sorted(set(ks or ()) | {opts.k}))
+    steps = {k: measure_step_s(lo.env, k, lo.policy, tuple(lo.hidden)) for k in ks}
+    base, per = measure_update_s(lo)
+    return CostModel(step_s_by_k=steps, update_base_s=base, update_per_result_s=per, **cost_kw)
+
+
+# ====================================================================== the simulation
+
+
+@dataclass
+class _Worker:
+    index: int
+    engine: Engine
+    step_s: float
+    key: str
+    theta_seen: int = -1  # index into the published θ list
+    update_seen: int = -1
+    update_s: float = RESULTS_EVERY_S * RESULTS_PER_UPDATE
+    last_update_t: float = 0.0
+    last_send: float = 0.0
+    last_obs: float = 0.0
+    last_status: float = 0.0
+    pending: list[Result] = field(default_factory=list)
+
+
+class VirtualCluster:
+    """One simulated run; `run()` writes the run directory and returns summary.json's dict."""
+
+    def __init__(self, opts: SimOptions, cost: CostModel) -> None:
+        self.opts = opts
+        self.cost = cost
+        lo = opts.learner
+        obs_dim, act_dim, max_steps = _env_facts(lo.env)
+        self.learner = Learner.create(lo, obs_dim, act_dim, max_steps)
+        self.learner.incarnation = 1  # a fixed incarnation keeps the run deterministic
+        self.learner.run_config = dataclasses.replace(self.learner.run_config, incarnation=1)
+        rng = np.random.default_rng(np.random.SeedSequence(lo.seed, spawn_key=(7,)))
+        z = rng.standard_normal(opts.workers)
+        k = opts.k
+        base = cost.step_s(k)
+        self.workers: list[_Worker] = []
+        for w in range(opts.workers):
+            engine = Engine(
+                env_id=lo.env,
+                env_kwargs={},
+                spec=self.learner.spec,
+                noise=self.learner.noise,
+                sigma=lo.sigma,
+                num_envs=k,
+                seed=int(np.random.SeedSequence(lo.seed, spawn_key=(8, w)).generate_state(1)[0]),
+                antithetic=lo.method == "es",
+            )
+            self.workers.append(
+                _Worker(w, engine, base * math.exp(cost.speed_spread * z[w]), f"sim/worker-{w}")
+            )
+        # θ messages as published: (arrival time at workers, message with and without quota)
+        self._pubs: list[tuple[float, ThetaMessage, ThetaMessage, frozenset[int]]] = []
+        self._pub_times: list[float] = []
+        self._arrivals: list[tuple[float, int, str, object]] = []  # (t, seq, kind, payload)
+        self._seq = 0
+        self._lt = 0.0  # the learner's clock
+        self._free_at = 0.0
+        self._eval_turn = 0
+        self._pending_eval: tuple[int, float] | None = None
+        self._rows: list[dict] = []
+        self.eval_env_steps = 0
+
+    # -------------------------------------------------------------- learner side
+    def _publish(self, t: float) -> None:
+        lr = self.learner
+        W = len(self.workers)
+        msg = lr.theta_message(1)  # quota if evaluating: every episode, to one worker
+        plain = dataclasses.replace(msg, eval_quota=0) if msg.eval_quota else msg
+        chosen: frozenset[int] = frozenset()
+        if msg.eval_quota:
+            episodes = self.opts.learner.eval_episodes
+            per = -(-episodes // W)
+            n = -(-episodes // per)
+            chosen = frozenset((self._eval_turn + j) % W for j in range(n))
+            self._eval_turn = (self._eval_turn + n) % W
+            msg = dataclasses.replace(msg, eval_quota=per)
+        arrive = t + self.cost.latency_s
+        self._pubs.append((arrive, msg, plain, chosen))
+        self._pub_times.append(arrive)
+
+    def _ingest(self, t: float, kind: str, payload: object) -> None:
+        lr = self.learner
+        if kind == "results":
+            key, results = payload
+            accepted = 0
+            for r in results:
+                accepted += lr.ingest_result(r, t)
+            if accepted:
+                lr.results_by_worker[key] += accepted
+        elif kind == "obs":
+            lr.obs_stat.merge(payload)
+        else:
+            key, status = payload
+            lr.ingest_status(key, status, t)
+
+    def _advance_learner(self, t: float) -> None:
+        lr = self.learner
+        arrivals = self._arrivals
+        while True:
+            ta = arrivals[0][0] if arrivals else math.inf
+            if lr.budget_left > 0 and lr.ready():
+                s = max(self._free_at, self._lt)
+                if s <= ta and s <= t:
+                    self._update(s)
+                    continue
+            if ta <= t:
+                _, _, kind, payload = heapq.heappop(arrivals)
+                self._lt = max(self._lt, ta)
+                self._ingest(ta, kind, payload)
+                for u, mean, _n in lr.completed_evals():
+                    self._pending_eval = (u, mean)
+                continue
+            return
+
+    def _update(self, s: float) -> None:
+        lr = self.learner
+        n = lr.batcher.batch_size
+        fields = lr.step()
+        done = s + self.cost.update_s(n)
+        self._lt = s
+        self._free_at = done
+        self._publish(done)
+        row = lr.metrics_row(fields, done, self._pending_eval, len(self.workers), s)
+        self._pending_eval = None
+        self._rows.append(row)
+
+    # -------------------------------------------------------------- worker side
+    def _send(self, t: float, kind: str, payload: object) -> None:
+        self._seq += 1
+        heapq.heappush(self._arrivals, (t + self.cost.latency_s, self._seq, kind, payload))
+
+    def _adopt(self, wk: _Worker, t: float) -> None:
+        i = bisect_right(self._pub_times, t) - 1
+        if i > wk.theta_seen:
+            _, msg, plain, chosen = self._pubs[i]
+            wk.theta_seen = i
+            wk.engine.set_theta(msg if wk.index in chosen else plain)
+            u = msg.update
+            if wk.update_seen >= 0 and u > wk.update_seen:
+                per_update = (t - wk.last_update_t) / (u - wk.update_seen)
+                wk.update_s = 0.8 * wk.update_s + 0.2 * per_update
+            wk.update_seen, wk.last_update_t = u, t
+
+    def _step_worker(self, wk: _Worker, t: float) -> float:
+        self._adopt(wk, t)
+        eval_before = wk.engine.counters.eval_episodes
+        results = wk.engine.step_many(1)
+        t_end = t + wk.step_s
+        if results:
+            if wk.engine.counters.eval_episodes != eval_before:
+                self.eval_env_steps += sum(r.length for r in results if r.seed is None)
+            wk.pending += results
+        send_every = min(RESULTS_EVERY_S, wk.update_s / RESULTS_PER_UPDATE)
+        if wk.pending and t_end - wk.last_send >= send_every:
+            self._send(t_end, "results", (wk.key, wk.pending))
+            wk.pending = []
+            wk.last_send = t_end
+        if t_end - wk.last_obs >= self.learner.run_config.obs_stat_every_s:
+            delta = wk.engine.take_obs_delta()
+            if delta.count > 0:
+                self._send(t_end, "obs", delta)
+            wk.last_obs = t_end
+        if t_end - wk.last_status >= STATUS_EVERY_S:
+            status = WorkerStatus(
+                busy=1.0,
+                env_steps=wk.engine.env_steps,
+                rss=0,
+                envs=wk.engine.num_envs,
+                episodes=wk.engine.counters.episodes,
+            )
+            self._send(t_end, "status", (wk.key, encode_status(status)))
+            wk.last_status = t_end
+        return t_end
+
+    # -------------------------------------------------------------- the run
+    def run(self, run_dir: Path) -> dict:
+        lr = self.learner
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / CONFIG).write_text(self.opts.learner.to_toml() + sim_toml(self.opts, self.cost))
+        t_phys = time.monotonic()
+        self._publish(0.0)
+        heap = [(self.cost.latency_s, w) for w in range(len(self.workers))]  # first θ fetched
+        heapq.heapify(heap)
+        reason = "budget"
+        with open(run_dir / METRICS, "w", buffering=1 << 16) as metrics:
+            written = 0
+            while lr.budget_left > 0:
+                t, w = heap[0]
+                if t > self.opts.max_virtual_s:
+                    reason = "max_virtual_s"
+                    break
+                self._advance_learner(t)
+                while written < len(self._rows):
+                    metrics.write(json.dumps(self._rows[written]) + "\n")
+                    written += 1
+                if lr.budget_left <= 0:
+                    break
+                heapq.heapreplace(heap, (self._step_worker(self.workers[w], t), w))
+            self._advance_learner(self._free_at)
+            for u, mean, _n in lr.completed_evals():
+                self._rows.append(
+                    {"update": lr.update, "eval_update": u, "eval_return": mean, "final": True}
+                )
+            for row in self._rows[written:]:
+                metrics.write(json.dumps(row) + "\n")
+        wall = self._free_at
+        save_state(run_dir / CHECKPOINT, lr.to_state(wall))
+        summary = lr.summary(wall, reason)
+        steps = sum(wk.engine.env_steps for wk in self.workers)
+        summary["sim"] = {
+            "workers": len(self.workers),
+            "envs_per_worker": self.opts.k,
+            "envs_in_flight": len(self.workers) * self.opts.k,
+            "virtual_s": wall,
+            "physical_s": round(time.monotonic() - t_phys, 1),
+            "env_steps_simulated": steps,
+            "eval_env_steps": self.eval_env_steps,
+            "cost": self.cost.to_dict(),
+        }
+        write_summary(run_dir, summary)
+        for wk in self.workers:
+            wk.engine.close()
+        return summary
+
+
+def sim_toml(opts: SimOptions, cost: CostModel) -> str:
+    lines = [
+        "",
+        "# virtual-time cluster",
+        f"sim-workers = {opts.workers}",
+        f"sim-envs-per-worker = {opts.k}",
+        f"sim-latency-s = {cost.latency_s!r}",
+        f"sim-speed-spread = {cost.speed_spread!r}",
+        f"sim-update-base-s = {cost.update_base_s!r}",
+        f"sim-update-per-result-s = {cost.update_per_result_s!r}",
+        "sim-step-s-by-k = { "
+        + ", ".join(f'"{k}" = {v!r}' for k, v in sorted(cost.step_s_by_k.items()))
+        + " }",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def simulate(opts: SimOptions) -> dict:
+    """Run one simulated training run into the learner options' run directory."""
+    cost = opts.cost if opts.cost is not None else calibrate(opts)
+    cluster = VirtualCluster(opts, cost)
+    return cluster.run(opts.learner.resolved_run_dir)
