@@ -122,6 +122,7 @@ def table(out: Path, configs: list[str]) -> str:
         ]
         if not figs:
             continue
+
         def col(k: str, figs: list[dict] = figs) -> list:
             return [f[k] for f in figs]
 

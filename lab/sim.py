@@ -103,6 +103,14 @@ class CostModel:
     def update_s(self, n: int) -> float:
         return self.update_base_s + self.update_per_result_s * n
 
+    @classmethod
+    def from_file(cls, path: Path | str, **override) -> CostModel:
+        """A cost model from JSON (`to_dict`'s form); keyword arguments replace its fields."""
+        data = json.loads(Path(path).read_text())
+        data["step_s_by_k"] = {int(k): float(v) for k, v in data["step_s_by_k"].items()}
+        data.update(override)
+        return cls(**data)
+
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["step_s_by_k"] = {str(k): v for k, v in self.step_s_by_k.items()}
@@ -190,7 +198,7 @@ def measure_update_s(
             learner.step()
             encode_theta(learner.theta_message(1))
             times.append(time.perf_counter() - t0)
-        out.append((n, float(np.median(times))))
+        out.append((n, float(np.min(times))))  # the least disturbed by other load
     (n0, t0_), (n1, t1_) = out
     per = max(0.0, (t1_ - t0_) / (n1 - n0))
     return max(0.0, t0_ - per * n0), per

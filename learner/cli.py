@@ -7,6 +7,7 @@ spawned) and hand it to `service.serve`.
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
 from typing import Annotated, Any
@@ -111,6 +112,119 @@ def serve(
     from dfd.learner.service import serve as run_service
 
     raise typer.Exit(run_service(opts))
+
+
+@app.command()
+def simulate(
+    env: Annotated[str, _opt("env")] = _D.env,
+    method: Annotated[str, _opt("method")] = _D.method,
+    seed: Annotated[int, _opt("seed")] = _D.seed,
+    total_timesteps: Annotated[str, _opt("total_timesteps")] = str(_D.total_timesteps),
+    batch_size: Annotated[int, _opt("batch_size")] = _D.batch_size,
+    sigma: Annotated[float, _opt("sigma")] = _D.sigma,
+    reference: Annotated[str, _opt("reference")] = _D.reference,
+    lr: Annotated[float, _opt("lr")] = _D.lr,
+    optimizer: Annotated[str, _opt("optimizer")] = _D.optimizer,
+    max_staleness: Annotated[int, _opt("max_staleness")] = _D.max_staleness,
+    policy: Annotated[str, _opt("policy")] = _D.policy,
+    hidden: Annotated[str, _opt("hidden")] = ",".join(map(str, _D.hidden)),
+    init: Annotated[str, _opt("init")] = _D.init,
+    eval_episodes: Annotated[int, _opt("eval_episodes")] = _D.eval_episodes,
+    eval_every: Annotated[int, _opt("eval_every")] = _D.eval_every,
+    run_dir: Annotated[Path | None, _opt("run_dir")] = None,
+    noise_size: Annotated[str, _opt("noise_size")] = str(_D.noise_size),
+    noise_seed: Annotated[int, _opt("noise_seed")] = _D.noise_seed,
+    obs_clip: Annotated[float, _opt("obs_clip")] = _D.obs_clip,
+    workers: Annotated[int, typer.Option("--workers", help="Simulated worker processes W.")] = 2,
+    envs_per_worker: Annotated[int, _opt("envs_per_worker")] = _D.envs_per_worker,
+    speed_spread: Annotated[
+        float,
+        typer.Option(help="σ of log worker speed (lognormal spread of the workers' step times)."),
+    ] = 0.1,
+    latency_ms: Annotated[
+        float, typer.Option(help="One-way message latency learner ↔ worker, ms.")
+    ] = 1.0,
+    cost: Annotated[
+        Path | None,
+        typer.Option(
+            help="JSON cost model (step_s_by_k, update_base_s, update_per_result_s), e.g. from "
+            "--calibrate; default: measured on this machine before the run."
+        ),
+    ] = None,
+    calibrate: Annotated[
+        bool, typer.Option(help="Only measure the cost model on this machine and print it (JSON).")
+    ] = False,
+    max_virtual_s: Annotated[
+        float, typer.Option(help="Stop at this virtual time even if budget remains.")
+    ] = float("inf"),
+) -> None:
+    """Train on a virtual-time cluster: W simulated workers × K envs, the real learner and envs.
+
+    Runs on one core; results reach the learner in the order a cluster with the given step costs,
+    worker speed spread and latency would deliver them. Writes the usual run directory, with
+    wall_s in virtual seconds (summary.json's "sim" says how long it really took).
+    """
+    import json
+
+    try:
+        opts = build_options(
+            {
+                "env": env,
+                "method": method,
+                "seed": seed,
+                "total_timesteps": total_timesteps,
+                "batch_size": batch_size,
+                "sigma": sigma,
+                "reference": reference,
+                "lr": lr,
+                "optimizer": optimizer,
+                "max_staleness": max_staleness,
+                "policy": policy,
+                "hidden": hidden,
+                "init": init,
+                "eval_episodes": eval_episodes,
+                "eval_every": eval_every,
+                "run_dir": run_dir,
+                "noise_size": noise_size,
+                "noise_seed": noise_seed,
+                "obs_clip": obs_clip,
+                "envs_per_worker": envs_per_worker,
+                "progress": "log",
+            }
+        )
+        opts.validate()
+        opts.check_env()
+        if workers < 1:
+            raise OptionError(f"--workers must be >= 1, got {workers}")
+        if speed_spread < 0 or latency_ms < 0:
+            raise OptionError("--speed-spread and --latency-ms must be >= 0")
+    except OptionError as exc:
+        typer.echo(f"dfd-learner: error: {exc}", err=True)
+        raise typer.Exit(2) from None
+
+    from dfd.lab.sim import CostModel, SimOptions
+    from dfd.lab.sim import calibrate as measure
+    from dfd.lab.sim import simulate as run_sim
+
+    sim = SimOptions(learner=opts, workers=workers, envs_per_worker=envs_per_worker)
+    extra = {"latency_s": latency_ms / 1e3, "speed_spread": speed_spread}
+    if calibrate:
+        typer.echo(json.dumps(measure(sim, ks=(1, 2, 4, 8, 16, 32), **extra).to_dict(), indent=2))
+        return
+    if cost is not None:
+        try:
+            model = CostModel.from_file(cost, **extra)
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            typer.echo(f"dfd-learner: error: --cost {cost}: {exc}", err=True)
+            raise typer.Exit(2) from None
+    else:
+        model = measure(sim, **extra)
+    summary = run_sim(dataclasses.replace(sim, cost=model))
+    typer.echo(
+        f"{summary['updates']} updates, {summary['timesteps']} timesteps in "
+        f"{summary['wall_s']:.1f} virtual s ({summary['sim']['physical_s']:.0f} s real), "
+        f"final eval {summary['final_eval_return']}"
+    )
 
 
 def _is_default(ctx: typer.Context, name: str) -> bool:

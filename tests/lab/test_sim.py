@@ -1,0 +1,223 @@
+"""The virtual-time cluster: its cost model, its ordering of events, its run directory.
+
+The simulation drives the real Learner and the real Engine; what is its own is the clock. These
+tests check the clock's promises: durations come from the cost model (a worker twice as slow
+delivers half the results; virtual time is env steps × step cost ÷ workers), messages are late by
+the latency (a longer latency makes results staler), the same options give the same run, and the
+run directory follows the learner's contract.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from dfd.lab.sim import CostModel, SimOptions, VirtualCluster
+from dfd.learner.options import LearnerOptions
+from dfd.learner.state import load_state
+
+ENV = "InvertedPendulum-v5"
+NOISE = 2**20
+
+
+def _opts(tmp_path: Path, name: str, **kw) -> LearnerOptions:
+    base = {
+        "env": ENV,
+        "seed": 3,
+        "total_timesteps": 6000,
+        "batch_size": 8,
+        "eval_episodes": 2,
+        "eval_every": 2,
+        "noise_size": NOISE,
+        "hidden": (8,),
+        "run_dir": tmp_path / name,
+    }
+    base.update(kw)
+    return LearnerOptions(**base)
+
+
+def _cost(**kw) -> CostModel:
+    return CostModel(step_s_by_k={4: 4e-3}, update_base_s=1e-3, update_per_result_s=0.0, **kw)
+
+
+def _rows(run_dir: Path) -> list[dict]:
+    return [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines() if x]
+
+
+# ---------------------------------------------------------------------- the cost model
+
+
+def test_step_cost_is_exact_where_measured_and_interpolated_per_env_between() -> None:
+    cost = CostModel(step_s_by_k={1: 100e-6, 16: 16 * 60e-6})
+    assert cost.step_s(1) == 100e-6
+    assert cost.step_s(16) == 16 * 60e-6
+    per_env_4 = cost.step_s(4) / 4
+    # log-linear in K between the measured per-env costs: geometric mean at K = 4
+    assert per_env_4 == pytest.approx(math.sqrt(100e-6 * 60e-6), rel=1e-9)
+    assert cost.step_s(64) == pytest.approx(64 * 60e-6)  # beyond: the largest K's per-env cost
+    assert cost.update_s(40) == pytest.approx(cost.update_base_s + 40 * cost.update_per_result_s)
+
+
+def test_cost_model_round_trips_through_its_file(tmp_path: Path) -> None:
+    cost = _cost(latency_s=0.004, speed_spread=0.3)
+    path = tmp_path / "cost.json"
+    path.write_text(json.dumps(cost.to_dict()))
+    assert CostModel.from_file(path) == cost
+    assert CostModel.from_file(path, latency_s=0.5).latency_s == 0.5
+
+
+# ---------------------------------------------------------------------- the clock
+
+
+def test_virtual_time_is_env_steps_times_step_cost_over_workers(tmp_path: Path) -> None:
+    opts = SimOptions(learner=_opts(tmp_path, "t"), workers=3, envs_per_worker=4)
+    cluster = VirtualCluster(opts, _cost(speed_spread=0.0))
+    summary = cluster.run(tmp_path / "t")
+    steps = summary["sim"]["env_steps_simulated"]  # training and evaluation, all workers
+    expected = steps / 4 * 4e-3 / 3
+    # every worker steps all the time; the run ends within one step and one update of the budget
+    assert summary["wall_s"] == pytest.approx(expected, rel=0.05)
+    assert summary["timesteps"] >= 6000
+
+
+def test_a_slower_worker_delivers_proportionally_fewer_results(tmp_path: Path) -> None:
+    opts = SimOptions(
+        learner=_opts(tmp_path, "s", total_timesteps=20_000), workers=2, envs_per_worker=4
+    )
+    cluster = VirtualCluster(opts, _cost(speed_spread=0.0))
+    cluster.workers[1].step_s *= 3.0
+    summary = cluster.run(tmp_path / "s")
+    by = summary["results_by_worker"]
+    fast, slow = by["sim/worker-0"], by["sim/worker-1"]
+    assert fast / slow == pytest.approx(3.0, rel=0.2)
+
+
+def test_the_same_options_give_the_same_run(tmp_path: Path) -> None:
+    runs = []
+    for name in ("a", "b"):
+        opts = SimOptions(learner=_opts(tmp_path, name), workers=3, envs_per_worker=4)
+        VirtualCluster(opts, _cost(speed_spread=0.5)).run(tmp_path / name)
+        runs.append(_rows(tmp_path / name))
+    assert runs[0] == runs[1]
+    assert len(runs[0]) > 10
+
+
+def test_latency_makes_results_staler(tmp_path: Path) -> None:
+    staleness = {}
+    for latency in (1e-3, 0.2):
+        name = f"l{latency}"
+        opts = SimOptions(
+            learner=_opts(tmp_path, name, total_timesteps=10_000), workers=4, envs_per_worker=4
+        )
+        VirtualCluster(opts, _cost(latency_s=latency, speed_spread=0.0)).run(tmp_path / name)
+        rows = [r for r in _rows(tmp_path / name) if "mean_staleness" in r]
+        staleness[latency] = sum(r["mean_staleness"] for r in rows) / len(rows)
+    # θ and results each take 0.2 s: an episode of a few tens of ms starts on a θ several
+    # updates old
+    assert staleness[0.2] > staleness[1e-3] + 1.0
+
+
+def test_results_reach_the_learner_in_virtual_time_order(tmp_path: Path) -> None:
+    opts = SimOptions(learner=_opts(tmp_path, "o"), workers=5, envs_per_worker=4)
+    cluster = VirtualCluster(opts, _cost(speed_spread=0.8))
+    seen: list[float] = []
+    ingest = cluster._ingest
+
+    def spy(t: float, kind: str, payload: object) -> None:
+        seen.append(t)
+        ingest(t, kind, payload)
+
+    cluster._ingest = spy  # type: ignore[method-assign]
+    cluster.run(tmp_path / "o")
+    assert len(seen) > 20
+    assert seen == sorted(seen)
+    rows = [r for r in _rows(tmp_path / "o") if "wall_s" in r]
+    walls = [r["wall_s"] for r in rows]
+    # the learner is busy for update_s (1 ms here) per update: publications are that far apart
+    gaps = [b - a for a, b in zip(walls, walls[1:], strict=False)]
+    assert min(gaps) >= 0.0009
+
+
+# ---------------------------------------------------------------------- the run directory
+
+
+def test_run_directory_follows_the_learner_contract(tmp_path: Path) -> None:
+    run = tmp_path / "rd"
+    opts = SimOptions(learner=_opts(tmp_path, "rd"), workers=2, envs_per_worker=4)
+    summary = VirtualCluster(opts, _cost()).run(run)
+    for name in ("metrics.jsonl", "summary.json", "config.toml", "checkpoint.npz"):
+        assert (run / name).is_file(), name
+    on_disk = json.loads((run / "summary.json").read_text())
+    assert on_disk["updates"] == summary["updates"] == load_state(run / "checkpoint.npz").update
+    assert on_disk["sim"]["workers"] == 2 and on_disk["sim"]["envs_in_flight"] == 8
+    rows = [r for r in _rows(run) if "timesteps" in r]
+    assert [r["update"] for r in rows] == list(range(1, len(rows) + 1))
+    for key in ("timesteps", "wall_s", "delayed_fraction", "mean_staleness", "eval_return"):
+        assert key in rows[-1]
+    assert any(r["eval_return"] is not None for r in rows)
+    assert "sim-workers = 2" in (run / "config.toml").read_text()
+
+
+def test_simulate_command_writes_a_run(tmp_path: Path) -> None:
+    cost = tmp_path / "cost.json"
+    cost.write_text(json.dumps(_cost().to_dict()))
+    run = tmp_path / "cli"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "dfd.learner",
+            "simulate",
+            "--env",
+            ENV,
+            "--workers",
+            "3",
+            "--envs-per-worker",
+            "4",
+            "--total-timesteps",
+            "3000",
+            "--batch-size",
+            "8",
+            "--hidden",
+            "8",
+            "--noise-size",
+            str(NOISE),
+            "--cost",
+            str(cost),
+            "--run-dir",
+            str(run),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["sim"]["workers"] == 3 and summary["timesteps"] >= 3000
+    bad = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "dfd.learner",
+            "simulate",
+            "--env",
+            ENV,
+            "--workers",
+            "0",
+            "--noise-size",
+            str(NOISE),
+            "--cost",
+            str(cost),
+            "--run-dir",
+            str(tmp_path / "x"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert bad.returncode == 2 and "--workers" in bad.stderr
