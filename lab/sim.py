@@ -185,7 +185,7 @@ def measure_update_s(
     obs_dim, act_dim, max_steps = _env_facts(opts.env)
     out = []
     for n in n_values:
-        o = dataclasses.replace(opts, batch_size=n, eval_episodes=0)
+        o = dataclasses.replace(opts, batch_size=n, eval_episodes=0)  # a fixed N
         learner = Learner.create(o, obs_dim, act_dim, max_steps)
         rng = np.random.default_rng(0)
         d = learner.spec.num_params

@@ -23,6 +23,7 @@ kept 100 past θ (its CLI used 10). Memory is (max_staleness + 1)·d·4 bytes: 1
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Iterable, Iterator, Mapping
 from enum import Enum
@@ -235,6 +236,23 @@ class EvalTracker:
         return out
 
 
+def auto_batch_size(envs_in_flight: int, per_env: float, minimum: int, even: bool = False) -> int:
+    """N for --batch-size auto: max(minimum, ⌈per_env × envs in flight⌉), rounded up to even
+    for es (antithetic pairs).
+
+    In a cluster running E episodes at once, about E/N updates happen during one episode, so a
+    result is about E/N updates stale and a share of the batch that grows with E/N was evaluated
+    on an older θ (learner docs: docs/scaling.md). Tying N to E keeps that ratio fixed as workers
+    join, as ES's batches grow with its workers.
+    """
+    if envs_in_flight < 0 or minimum < 1 or not per_env > 0:
+        raise ValueError("envs_in_flight >= 0, minimum >= 1 and per_env > 0 are required")
+    n = max(minimum, math.ceil(per_env * envs_in_flight - 1e-9))
+    if even and n % 2:
+        n += 1
+    return n
+
+
 class Batcher:
     """Collects results into batches of exactly `batch_size` for the estimator of `method`.
 
@@ -271,6 +289,16 @@ class Batcher:
         """Batches taken."""
         self.taken = 0
         """Results handed out in batches."""
+
+    def resize(self, batch_size: int) -> None:
+        """Use `batch_size` results per batch from the next `take` on; pending results stay.
+
+        max_pending grows with it (never shrinks: nothing already accepted is dropped for it).
+        """
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        self.batch_size = batch_size
+        self.max_pending = max(self.max_pending, DEFAULT_PENDING_FACTOR * batch_size)
 
     # -- arrivals ---------------------------------------------------------------------------
 

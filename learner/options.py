@@ -41,8 +41,12 @@ class LearnerOptions:
     """Seed of θ's initialisation and of the learner's random state."""
     total_timesteps: int = 50_000_000
     """Env steps of training results (used or discarded) after which the run ends; eval excluded."""
-    batch_size: int = 40
-    """Results per update (N); for es this is N evaluations, i.e. N/2 antithetic pairs."""
+    batch_size: int | str = 40
+    """Results per update N (es: N evaluations, N/2 pairs), or auto: N follows the envs in flight"""
+    batch_per_env: float = 1.25
+    """With --batch-size auto: N = max(--batch-min, this × the envs in flight workers report)."""
+    batch_min: int = 40
+    """With --batch-size auto: the smallest N (also N until workers have reported)."""
     sigma: float = 0.02
     """Perturbation scale σ: workers evaluate θ + σε."""
     reference: str = "paper"
@@ -113,6 +117,16 @@ class LearnerOptions:
         return Path("runs") / self.resolved_run_id
 
     @property
+    def batch_auto(self) -> bool:
+        """Whether N follows the envs in flight (--batch-size auto)."""
+        return self.batch_size == "auto"
+
+    @property
+    def initial_batch_size(self) -> int:
+        """N of the first update: the number given, or --batch-min for auto."""
+        return self.batch_min if self.batch_auto else int(self.batch_size)
+
+    @property
     def local_connect_endpoint(self) -> str:
         """Where local workers connect: the first TCP listen endpoint, on loopback."""
         for ep in self.listen:
@@ -154,10 +168,24 @@ class LearnerOptions:
         need(self.progress in ("auto", "bar", "log"), "--progress must be auto, bar or log")
         need(self.sigma > 0 and self.sigma < float("inf"), f"--sigma must be > 0, got {self.sigma}")
         need(self.lr > 0 and self.lr < float("inf"), f"--lr must be > 0, got {self.lr}")
-        need(self.batch_size >= 2, f"--batch-size must be at least 2, got {self.batch_size}")
         need(
-            self.method != "es" or self.batch_size % 2 == 0,
-            f"--batch-size must be even for es (antithetic pairs), got {self.batch_size}",
+            self.batch_auto
+            or (isinstance(self.batch_size, int) and not isinstance(self.batch_size, bool)),
+            f"--batch-size must be a number or auto, got {self.batch_size!r}",
+        )
+        need(
+            self.initial_batch_size >= 2,
+            f"--batch-size must be at least 2, got {self.batch_size}"
+            if not self.batch_auto
+            else f"--batch-min must be at least 2, got {self.batch_min}",
+        )
+        need(
+            self.method != "es" or self.initial_batch_size % 2 == 0,
+            f"--batch-size must be even for es (antithetic pairs), got {self.initial_batch_size}",
+        )
+        need(
+            0 < self.batch_per_env < float("inf"),
+            f"--batch-per-env must be > 0, got {self.batch_per_env}",
         )
         need(
             self.total_timesteps >= 1, f"--total-timesteps must be >= 1, got {self.total_timesteps}"
@@ -287,6 +315,19 @@ def parse_count(text: str | int) -> int:
     if value != value or value in (float("inf"), float("-inf")) or value != int(value):
         raise OptionError(f"not a whole count: {text!r}")
     return int(value)
+
+
+def parse_batch_size(text: str | int) -> int | str:
+    """--batch-size: "auto" or a whole number."""
+    if isinstance(text, int) and not isinstance(text, bool):
+        return text
+    s = str(text).strip().lower()
+    if s == "auto":
+        return "auto"
+    try:
+        return int(s)
+    except ValueError:
+        raise OptionError(f"--batch-size must be a number or auto, got {text!r}") from None
 
 
 def parse_int_list(text: str | tuple[int, ...] | list[int]) -> tuple[int, ...]:

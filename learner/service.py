@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dfd.learner.batcher import Batcher, EvalTracker, ThetaWindow, Verdict
+from dfd.learner.batcher import Batcher, EvalTracker, ThetaWindow, Verdict, auto_batch_size
 from dfd.learner.diagnostics import batch_diagnostics
 from dfd.learner.estimators import estimate
 from dfd.learner.optim import make_optimizer
@@ -100,7 +100,7 @@ class Learner:
         self.optimizer = make_optimizer(o.optimizer, self.spec.num_params, o.lr)
         self.window = ThetaWindow(o.max_staleness)
         self.window.push(self.update, self.theta)
-        self.batcher = Batcher(o.batch_size, o.max_staleness, o.method)
+        self.batcher = Batcher(o.initial_batch_size, o.max_staleness, o.method)
         self.evals = EvalTracker()
         self.obs_stat = RunningStat(self.spec.obs_dim)
         self.obs_snapshot = (
@@ -207,6 +207,19 @@ class Learner:
                 self._reject("status_overflow", f"more than {MAX_TRACKED_WORKERS} workers", now)
                 return
         self.worker_status[key] = (now, status)
+        if self.opts.batch_auto:
+            self.batcher.resize(
+                auto_batch_size(
+                    self.envs_in_flight(now),
+                    self.opts.batch_per_env,
+                    self.opts.batch_min,
+                    even=self.opts.method == "es",
+                )
+            )
+
+    def envs_in_flight(self, now: float) -> int:
+        """Envs the workers that reported in the last STATUS_FRESH_S step in lockstep, in all."""
+        return sum(s.envs for t, s in self.worker_status.values() if now - t <= STATUS_FRESH_S)
 
     def worker_figures(self, now: float) -> dict[str, float | None]:
         """Mean busy fraction and largest peak RSS (MiB) of the workers that reported lately."""
@@ -425,6 +438,8 @@ class Learner:
             for k, v in state.counters.items()
             if k.startswith("batcher_")
         }
+        if opts.batch_auto:  # N may have grown past the first N's pending bound before
+            self.batcher.max_pending = max(self.batcher.max_pending, len(state.pending))
         self.batcher.restore(state.pending, batcher_counters, state.timesteps)
         for k, v in state.counters.items():
             if k.startswith("rejected_"):
@@ -463,7 +478,7 @@ def make_run_config(opts: LearnerOptions, incarnation: int, noise_digest: str) -
         obs_clip=opts.obs_clip,
         obs_stat_every_s=1.0,
         max_staleness=opts.max_staleness,
-        batch_size=opts.batch_size,
+        batch_size=opts.initial_batch_size,
     )
 
 
