@@ -50,7 +50,7 @@ class LearnerOptions:
     sigma: float = 0.02
     """Perturbation scale σ: workers evaluate θ + σε."""
     reference: str = "paper"
-    """dfd's baseline for R̃_i: paper (R̃_ref, estimating R(θ_u)) or cohort (same-θ_{u_i} mean)."""
+    """dfd's baseline for R̃_i: paper (R̃_ref), cohort (same-θ_{u_i} mean) or auto (see docs)."""
     lr: float = 0.01
     """Learning rate of the optimizer."""
     optimizer: str = "adam"
@@ -122,6 +122,13 @@ class LearnerOptions:
         return self.batch_size == "auto"
 
     @property
+    def resolved_reference(self) -> str:
+        """The estimator's reference: auto is cohort with --batch-size auto, else the paper's."""
+        if self.reference != "auto":
+            return self.reference
+        return "cohort" if self.batch_auto else "paper"
+
+    @property
     def initial_batch_size(self) -> int:
         """N of the first update: the number given, or --batch-min for auto."""
         return self.batch_min if self.batch_auto else int(self.batch_size)
@@ -157,8 +164,8 @@ class LearnerOptions:
             f"--policy must be one of {', '.join(POLICIES)}, not {self.policy!r}",
         )
         need(
-            self.reference in REFERENCES,
-            f"--reference must be one of {', '.join(REFERENCES)}, not {self.reference!r}",
+            self.reference in (*REFERENCES, "auto"),
+            f"--reference must be one of {', '.join(REFERENCES)} or auto, not {self.reference!r}",
         )
         need(
             self.init in INIT_SCHEMES,

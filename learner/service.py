@@ -263,7 +263,7 @@ class Learner:
             window=self.window,
             noise=self.noise,
             sigma=self.opts.sigma,
-            reference=self.opts.reference,
+            reference=self.opts.resolved_reference,
         )
         delta = self.optimizer.step(est.grad)
         self.theta = (self.theta.astype(np.float64) + delta).astype(np.float32)

@@ -393,3 +393,81 @@ def test_dfd_needs_the_theta_of_every_delayed_result(noise: NoiseTable) -> None:
         run("dfd", results, thetas, noise, window=short)
     # fd never looks the old θ up: the delayed result is discarded
     assert run("fd", results, thetas, noise, window=short).discarded == 1
+
+
+def reference_cohort(results, thetas, u, noise, sigma) -> np.ndarray:
+    """dfd with reference="cohort": each R̃_i minus the mean R̃ of its own θ_{u_i}, explicit λ_i."""
+    d = thetas[u].size
+    rewards = np.array([r.reward for r in results])
+    standardized = (rewards - rewards.mean()) / rewards.std()
+    g = np.zeros(d)
+    for r, r_std in zip(results, standardized, strict=True):
+        same = [s for q, s in zip(results, standardized, strict=True) if q.update == r.update]
+        offset, sign = offset_sign(r.seed)
+        lam = (
+            sigma * sign * noise.get(offset, d).astype(np.float64)
+            + thetas[r.update].astype(np.float64)
+            - thetas[u].astype(np.float64)
+        )
+        g += (r_std - np.mean(same)) * lam / (lam @ lam)
+    return g / len(results)
+
+
+def test_cohort_reference_matches_per_sample_reference(noise: NoiseTable) -> None:
+    d = 29
+    rng = np.random.default_rng(5)
+    thetas = theta_history(rng, d, updates=7, step=0.1)
+    results = perturbed_results(
+        rng, noise, thetas, list(rng.integers(0, 5, size=50)), lambda a: rng.normal()
+    )
+    u = len(thetas) - 1
+    est = estimate(
+        "dfd",
+        results,
+        theta_u=thetas[u],
+        update=u,
+        window=window_of(thetas),
+        noise=noise,
+        sigma=SIGMA,
+        reference="cohort",
+    )
+    want = reference_cohort(results, thetas, u, noise, SIGMA)
+    np.testing.assert_allclose(est.grad, want, rtol=1e-10, atol=1e-12 * np.abs(want).max())
+    assert not est.r_ref_from_current and est.r_ref == 0.0
+
+
+def test_cohort_reference_ignores_a_reward_offset_per_cohort(noise: NoiseTable) -> None:
+    """Results of an older θ that score higher for a reason unrelated to their ε (they were long
+    episodes, so they came back late) pull the paper's estimate toward that older θ; with the
+    cohort reference, offsets per θ_{u_i} change nothing but the batch's reward scale."""
+    d = 23
+    rng = np.random.default_rng(9)
+    thetas = theta_history(rng, d, updates=4, step=0.5)
+    u = len(thetas) - 1
+    w = rng.normal(size=d)
+    staleness = [0] * 20 + [1] * 20 + [2] * 20
+    base = perturbed_results(rng, noise, thetas, staleness, lambda a: float(w @ a))
+    offset = {u: 0.0, u - 1: 3.0, u - 2: 6.0}
+    shifted = [Result(r.reward + offset[r.update], r.seed, r.length, r.update) for r in base]
+
+    def grad(results, reference):
+        return estimate(
+            "dfd",
+            results,
+            theta_u=thetas[u],
+            update=u,
+            window=window_of(thetas),
+            noise=noise,
+            sigma=SIGMA,
+            reference=reference,
+        )
+
+    plain, moved = grad(base, "cohort"), grad(shifted, "cohort")
+    scale = moved.reward_std / plain.reward_std  # standardization divides by the batch's std
+    np.testing.assert_allclose(moved.grad * scale, plain.grad, rtol=1e-9, atol=1e-12)
+    # the paper's reference gives the offsets a pull along θ_{u−k} − θ_u
+    p_plain, p_moved = grad(base, "paper"), grad(shifted, "paper")
+    back = (thetas[u - 2] - thetas[u]).astype(np.float64)
+    assert cosine(p_moved.grad, back) > cosine(p_plain.grad, back) + 0.2
+    with pytest.raises(ValueError, match="reference"):
+        grad(base, "nope")
