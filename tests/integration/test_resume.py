@@ -16,12 +16,15 @@ SIGKILL once a checkpoint exists, and starts it again with `--resume` on the sam
 workers keep running; they reconnect on their own. A Zenoh session of the test records result
 messages; once the resumed learner has passed the update the dead one reached, it replays real
 pre-crash messages (valid records of the old θ_u, for update numbers the new learner has now
-produced), which must all be counted as `other_incarnation`.
+produced), which must all be counted as `other_incarnation`. The resumed run is ended with SIGINT
+once its checkpoint shows them counted: every step waits for an event, none for a budget that a
+busy machine could spend before the event.
 """
 
 from __future__ import annotations
 
 import json
+import signal
 import socket
 import subprocess
 import threading
@@ -55,6 +58,10 @@ from tests.integration.helpers import (
 ENV = "InvertedPendulum-v5"
 OBS_DIM, ACT_DIM, MAX_EPISODE_STEPS = 4, 1, 1000
 RUN_ID = "resume"
+BUDGET = "1e9"
+"""Timesteps: more than any run of the test reaches (the test stops the resumed run itself)."""
+WAIT_S = 300.0
+"""Bound on each wait for an event: only a hang reaches it, however busy the machine is."""
 
 
 # ====================================================================== the Learner class
@@ -181,7 +188,7 @@ def _open(config: zenoh.Config, timeout: float) -> zenoh.Session:
             time.sleep(0.2)
 
 
-def _learner_cmd(run_dir: Path, port: int, budget: int, *extra: str) -> list[str]:
+def _learner_cmd(run_dir: Path, port: int, budget: int | str, *extra: str) -> list[str]:
     return learner_cmd(
         run_dir,
         listen=f"tcp/127.0.0.1:{port}",
@@ -196,7 +203,6 @@ def _worker_cmd(port: int, seed: int) -> list[str]:
     return worker_cmd(f"tcp/127.0.0.1:{port}", RUN_ID, envs=2, seed=seed)
 
 
-
 def _rows(run_dir: Path) -> list[dict]:
     if not (run_dir / "metrics.jsonl").exists():
         return []
@@ -208,8 +214,39 @@ def _last_update(run_dir: Path) -> int:
     return rows[-1]["update"] if rows else 0
 
 
-def run_kill_and_resume(tmp_path: Path, budget: int = 400_000, replay_n: int = 20) -> dict:
-    """The scenario; returns its figures (checked by the test, printed by bench/fault_matrix)."""
+def _stop_past_checkpoint(learner: subprocess.Popen, run_dir: Path, timeout: float) -> None:
+    """Leave the learner SIGSTOPped at least one update past its newest checkpoint.
+
+    It is stopped before the test looks, so that no checkpoint can be written between the look
+    and the SIGKILL; if the newest checkpoint is as new as the metrics, it goes on for a while.
+    """
+    ckpt = run_dir / "checkpoint.npz"
+    deadline = time.monotonic() + timeout
+    while True:
+        # the next checkpoint comes 5 updates after this one (--checkpoint-every 5)
+        assert wait_for(
+            lambda: _last_update(run_dir) >= load_state(ckpt).update + 3,
+            timeout=max(1.0, deadline - time.monotonic()),
+        ), "no update past the checkpoint"
+        learner.send_signal(signal.SIGSTOP)
+        if _last_update(run_dir) > load_state(ckpt).update:
+            return
+        learner.send_signal(signal.SIGCONT)
+        assert time.monotonic() < deadline, "the learner never got past its checkpoint"
+
+
+def _counted_other_incarnation(run_dir: Path) -> int:
+    """`other_incarnation` rejections in the newest checkpoint (written every few updates)."""
+    return load_state(run_dir / "checkpoint.npz").counters.get("rejected_other_incarnation", 0)
+
+
+def run_kill_and_resume(tmp_path: Path, replay_n: int = 20) -> dict:
+    """The scenario; returns its figures (checked by the test, printed by bench/fault_matrix).
+
+    Nothing in it is a budget the machine's speed could spend early: the dead learner is killed
+    once it is past a checkpoint, and the resumed one runs until its checkpoint shows it counted
+    the replayed messages, then gets SIGINT.
+    """
     port = free_port()
     run_dir = tmp_path / "run"
     keys = Keys(RUN_ID)
@@ -217,20 +254,19 @@ def run_kill_and_resume(tmp_path: Path, budget: int = 400_000, replay_n: int = 2
     procs: list[subprocess.Popen] = []
     observer = None
     try:
-        procs.append(spawn(_learner_cmd(run_dir, port, budget), learner_log))
+        procs.append(spawn(_learner_cmd(run_dir, port, BUDGET), learner_log))
         observer = Observer(port, keys)
         workers = [spawn(_worker_cmd(port, 10 * i), tmp_path / f"worker{i}.log") for i in range(2)]
         procs += workers
         old_inc = None
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + WAIT_S
         while old_inc is None and time.monotonic() < deadline:
             old_inc = observer.incarnation()
         assert old_inc is not None, "the learner's config queryable never answered"
         ckpt = run_dir / "checkpoint.npz"
-        assert wait_for(ckpt.exists, timeout=90), "no checkpoint was written"
-        # kill 3 updates past the newest checkpoint: the next one comes 5 updates after it
-        # (--checkpoint-every 5), so the dead learner's last updates will be made again
-        assert wait_for(lambda: _last_update(run_dir) >= load_state(ckpt).update + 3, timeout=90)
+        assert wait_for(ckpt.exists, timeout=WAIT_S), "no checkpoint was written"
+        # the dead learner's updates past its checkpoint will be made again by the resumed one
+        _stop_past_checkpoint(procs[0], run_dir, timeout=WAIT_S)
         procs[0].kill()  # SIGKILL: no exit path runs, no final checkpoint
         procs[0].wait(timeout=30)
         t_kill = time.monotonic()
@@ -243,22 +279,33 @@ def run_kill_and_resume(tmp_path: Path, budget: int = 400_000, replay_n: int = 2
         replay = (redone or old_msgs)[-replay_n:]
         assert replay, "no pre-crash result was seen"
 
-        procs[0] = spawn(_learner_cmd(run_dir, port, budget, "--resume"), learner_log)
+        procs[0] = spawn(_learner_cmd(run_dir, port, BUDGET, "--resume"), learner_log)
         new_inc = None
-        deadline = time.monotonic() + 90
+        deadline = time.monotonic() + WAIT_S
         while new_inc in (None, old_inc) and time.monotonic() < deadline:
             new_inc = observer.incarnation()
             time.sleep(0.05)
         assert new_inc not in (None, old_inc), "the resumed learner never answered"
         t_resumed = time.monotonic()
-        # replay once the pre-crash θ's update numbers name θ of the resumed learner
-        target = max(_max_update(m[3]) for m in replay)
-        assert wait_for(lambda: _last_update(run_dir) > target, timeout=90), (
-            "the resumed learner made no progress: " + _tail(learner_log)
+        # replay once the resumed learner is past the crash: the pre-crash θ's update numbers
+        # then name θ of the resumed learner
+        assert wait_for(lambda: _last_update(run_dir) > killed_at, timeout=WAIT_S), (
+            "the resumed learner never got past the crash: " + _tail(learner_log)
         )
         observer.replay(replay)
-        assert procs[0].wait(timeout=180) == 0, _tail(learner_log)
-        worker_codes = [w.wait(timeout=30) for w in workers]
+        # stop the run once a checkpoint shows the replayed messages and the stragglers of the
+        # old θ seen so far all counted (SIGINT ends the loop before the inbox is drained again)
+        counted = wait_for(
+            lambda: (
+                _counted_other_incarnation(run_dir)
+                >= len(replay) + len(observer.since(t_resumed, old_inc))
+            ),
+            timeout=WAIT_S,
+        )
+        assert counted, "the replayed messages were not counted: " + _tail(learner_log)
+        procs[0].send_signal(signal.SIGINT)
+        assert procs[0].wait(timeout=WAIT_S) == 0, _tail(learner_log)
+        worker_codes = [w.wait(timeout=60) for w in workers]
         stragglers = observer.since(t_resumed, old_inc)
         new_msgs = observer.since(t_resumed, new_inc)
     finally:
@@ -266,6 +313,7 @@ def run_kill_and_resume(tmp_path: Path, budget: int = 400_000, replay_n: int = 2
             observer.close()
         for p in procs:
             if p.poll() is None:
+                p.send_signal(signal.SIGCONT)
                 p.kill()
                 p.wait()
     summary = read_summary(run_dir)
@@ -303,7 +351,7 @@ def _tail(path: Path, n: int = 30) -> str:
 def check_kill_and_resume(out: dict) -> None:
     """The scenario's claims about `out`; raises AssertionError naming the first that fails."""
     summary, state = out["summary"], out["checkpoint"]
-    assert summary["completed"] is True and summary["stop_reason"] == "budget", summary
+    assert summary["stop_reason"] == "SIGINT", summary
     # metrics.jsonl was appended to, and the resumed updates continue from the checkpoint
     assert out["metrics_after"].startswith(out["metrics_before"])
     n_before = len([ln for ln in out["metrics_before"].splitlines() if ln.strip()])
