@@ -110,8 +110,7 @@ def resume(args: argparse.Namespace, tmp: Path, i: int, row: Row) -> None:
 def churn(args: argparse.Namespace, tmp: Path, i: int, row: Row) -> None:
     from tests.integration.test_churn import check_churn, run_churn
 
-    budget = int(800_000 * max(1.0, args.kills / 8))
-    out = run_churn(tmp, kills=args.kills, budget=budget, seed=i)
+    out = run_churn(tmp, kills=args.kills, seed=i)
     rows, summary = out["rows"], out["summary"]
     kills = [t for t, what, _pid in out["events"] if what == "kill"]
     row.add("SIGKILLs", out["kills"])

@@ -13,8 +13,13 @@ import threading
 import time
 from pathlib import Path
 
+import zenoh
+
 from dfd.learner.options import LearnerOptions
 from dfd.learner.service import serve
+from dfd.protocol.keys import Keys, parse_results_key_worker
+from dfd.protocol.runconfig import decode_run_config
+from dfd.protocol.zenoh_config import build_config
 from dfd.worker.options import WorkerOptions
 from dfd.worker.service import run_worker
 
@@ -113,6 +118,18 @@ def read_metrics(run_dir: Path) -> list[dict]:
     return [json.loads(line) for line in text.splitlines() if line.strip()]
 
 
+def checkpoint_counter(run_dir: Path, name: str) -> int:
+    """A counter (e.g. `rejected_malformed`) of the newest checkpoint; 0 while there is none.
+
+    The learner writes its checkpoint every few updates: a counter there has been counted by the
+    learner, whereas a message seen by the test may still wait in the learner's inbox.
+    """
+    from dfd.learner.state import load_state
+
+    path = run_dir / "checkpoint.npz"
+    return load_state(path).counters.get(name, 0) if path.exists() else 0
+
+
 def read_summary(run_dir: Path) -> dict:
     return json.loads((run_dir / "summary.json").read_text())
 
@@ -190,3 +207,65 @@ def spawn(cmd: list[str], log: Path) -> subprocess.Popen:
     """Start a process whose output goes to `log` (never an unread pipe)."""
     with log.open("a") as out:
         return subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+
+
+# ---------------------------------------------------------------- a Zenoh client of the test
+class Observer:
+    """A client session of the test that records every result message it sees, with a clock."""
+
+    def __init__(self, port: int, keys: Keys) -> None:
+        self.keys = keys
+        config = build_config(
+            mode="client", connect=(f"tcp/127.0.0.1:{port}",), connect_timeout_s=2.0
+        )
+        self.session = _open(config, timeout=60)
+        self.lock = threading.Lock()
+        self.messages: list[tuple[float, int, str, bytes]] = []
+        self._sub = self.session.declare_subscriber(keys.results_all, self._on_result)
+
+    def _on_result(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        inc, _worker = parse_results_key_worker(key)
+        with self.lock:
+            self.messages.append((time.monotonic(), inc, key, sample.payload.to_bytes()))
+
+    def incarnation(self, timeout: float = 1.0) -> int | None:
+        for reply in self.session.get(self.keys.config, timeout=timeout):
+            if reply.ok is not None:
+                return decode_run_config(reply.ok.payload.to_bytes()).incarnation
+        return None
+
+    def since(self, t: float, incarnation: int) -> list[tuple[float, int, str, bytes]]:
+        with self.lock:
+            return [m for m in self.messages if m[0] >= t and m[1] == incarnation]
+
+    def of_worker(self, worker: str, since: float = 0.0) -> int:
+        """Result messages of `worker` seen from time `since` on."""
+        with self.lock:
+            keys = [key for t, _inc, key, _p in self.messages if t >= since]
+        return sum(1 for key in keys if parse_results_key_worker(key)[1] == worker)
+
+    def replay(self, messages: list[tuple[float, int, str, bytes]]) -> None:
+        """Publish the messages again, as they were (not delivered to this session itself)."""
+        for _t, _inc, key, payload in messages:
+            self.session.put(
+                key,
+                payload,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                allowed_destination=zenoh.Locality.REMOTE,
+            )
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        self.session.close()
+
+
+def _open(config: zenoh.Config, timeout: float) -> zenoh.Session:
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return zenoh.open(config)
+        except zenoh.ZError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)

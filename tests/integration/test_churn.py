@@ -4,16 +4,18 @@ Paper, section "DFD Implementation": the learner collects N results from whichev
 them and never waits for a particular worker (DFD's point is that no update waits for the slowest
 episode). Here three worker processes run next to a learner process over TCP; 8 times during the
 run one of them, chosen at random, is killed with SIGKILL (no exit path runs, its episodes in
-flight are lost) and a new one is started in its place. The kills fall at random points of the
-timestep budget, at least 1 s apart, so that all of them land inside the run whatever the
-machine's speed (here they come 1 to 3 s apart). The run must complete its budget, the learner's
-`workers` count (liveliness tokens) must follow the kills and starts down and up, and the
-replacement workers' results must be used.
+flight are lost) and a new one is started in its place. Each kill comes 1 to 3 updates (chosen at
+random) and at least 1 s after the previous one, so that the learner must go on updating through
+the churn, and every kill lands inside the run whatever the machine's speed: the run has no budget
+to spend before the churn is over. The test ends it with SIGINT once every surviving worker's
+results have reached the learner. The learner's `workers` count (liveliness tokens) must follow
+the kills and starts down and up, and the replacement workers' results must be used.
 """
 
 from __future__ import annotations
 
 import random
+import signal
 import socket
 import subprocess
 import time
@@ -21,7 +23,10 @@ from pathlib import Path
 
 import pytest
 
+from dfd.protocol.keys import Keys
 from tests.integration.helpers import (
+    Observer,
+    checkpoint_counter,
     free_port,
     learner_cmd,
     read_metrics,
@@ -34,17 +39,18 @@ from tests.integration.helpers import (
 ENV = "InvertedPendulum-v5"
 RUN_ID = "churn"
 MIN_GAP_S = 1.0
+WAIT_S = 300.0
+"""Bound on each wait for an event: only a hang reaches it, however busy the machine is."""
 
 
-def _learner_cmd(run_dir: Path, port: int, budget: int) -> list[str]:
+def _learner_cmd(run_dir: Path, port: int) -> list[str]:
     return learner_cmd(
-        run_dir, listen=f"tcp/127.0.0.1:{port}", budget=budget, run_id=RUN_ID, env=ENV
+        run_dir, listen=f"tcp/127.0.0.1:{port}", budget="1e9", run_id=RUN_ID, env=ENV
     )
 
 
 def _worker_cmd(port: int) -> list[str]:
     return worker_cmd(f"tcp/127.0.0.1:{port}", RUN_ID, envs=1)
-
 
 
 def _rows(run_dir: Path) -> list[dict]:
@@ -53,19 +59,24 @@ def _rows(run_dir: Path) -> list[dict]:
     return [m for m in read_metrics(run_dir) if "timesteps" in m]
 
 
-def run_churn(
-    tmp_path: Path, kills: int = 8, budget: int = 800_000, workers: int = 3, seed: int = 0
-) -> dict:
+def _last_update(run_dir: Path) -> int:
+    rows = _rows(run_dir)
+    return rows[-1]["update"] if rows else 0
+
+
+def run_churn(tmp_path: Path, kills: int = 8, workers: int = 3, seed: int = 0) -> dict:
     """The scenario; returns its figures (checked by the test, printed by bench/fault_matrix)."""
     rng = random.Random(seed)
     port = free_port()
     run_dir = tmp_path / "run"
     log_dir = tmp_path / "logs"
     log_dir.mkdir()
-    learner = spawn(_learner_cmd(run_dir, port, budget), log_dir / "learner.log")
+    keys = Keys(RUN_ID)
+    learner = spawn(_learner_cmd(run_dir, port), log_dir / "learner.log")
     alive: list[subprocess.Popen] = []
     started: list[subprocess.Popen] = []
     events: list[tuple[float, str, int]] = []  # (time, "kill" | "start", pid)
+    observer = None
 
     def start() -> None:
         p = spawn(_worker_cmd(port), log_dir / f"worker-{len(started)}.log")
@@ -74,36 +85,55 @@ def run_churn(
         events.append((time.monotonic(), "start", p.pid))
 
     try:
+        observer = Observer(port, keys)
         for _ in range(workers):
             start()
-        # the kills fall at random points of the budget, so that they all land inside the run
-        # whatever the machine's speed (here 1 to 3 s apart), and at least MIN_GAP_S apart
-        marks = sorted(rng.uniform(0.1, 0.8) * budget for _ in range(kills))
-        assert wait_for(lambda: len(_rows(run_dir)) >= 3, timeout=90), "no updates"
+        assert wait_for(lambda: _last_update(run_dir) >= 3, timeout=WAIT_S), "no updates"
+        incarnation = observer.incarnation(timeout=10.0)
+        assert incarnation is not None, "the learner's config queryable never answered"
         t_churn = time.monotonic()
-        updates_at_churn_start = 0
-        done = 0
+        updates_at_churn_start = _last_update(run_dir)
         last_kill = 0.0
-        while done < kills and learner.poll() is None:
-            rows = _rows(run_dir)
-            if rows[-1]["timesteps"] < marks[done] or time.monotonic() - last_kill < MIN_GAP_S:
-                time.sleep(0.05)
-                continue
-            if done == 0:
-                t_churn = time.monotonic()
-                updates_at_churn_start = rows[-1]["update"]
+        for _ in range(kills):
+            # each kill comes 1 to 3 updates after the previous one (the learner must go on
+            # updating through the churn) and at least MIN_GAP_S after it
+            after = _last_update(run_dir) + rng.randint(1, 3)
+            assert wait_for(lambda a=after: _last_update(run_dir) >= a, timeout=WAIT_S), (
+                "the learner stopped updating during the churn"
+            )
+            time.sleep(max(0.0, last_kill + MIN_GAP_S - time.monotonic()))
             last_kill = time.monotonic()
             victim = alive.pop(rng.randrange(len(alive)))
             victim.kill()
             victim.wait(timeout=30)
             events.append((time.monotonic(), "kill", victim.pid))
-            done += 1
             start()
         t_churn_end = time.monotonic()
-        updates_at_churn_end = _rows(run_dir)[-1]["update"]
-        code = learner.wait(timeout=180)
-        worker_codes = [p.wait(timeout=30) for p in alive]
+        updates_at_churn_end = _last_update(run_dir)
+        survivors = {f"{socket.gethostname()}-{p.pid}-0" for p in alive}
+        # the run goes on after the churn until every survivor's results reach the learner and
+        # it counts all of them again (both wait for worker processes to start, however long
+        # that takes on this machine)
+        assert wait_for(
+            lambda: (
+                all(observer.of_worker(w) > 0 for w in survivors)
+                and _last_update(run_dir) > updates_at_churn_end
+                and _rows(run_dir)[-1]["workers"] == workers
+            ),
+            timeout=WAIT_S,
+        ), "the survivors' results never reached the learner"
+        # then a malformed message of the test: counted in a checkpoint, it was drained from
+        # the learner's inbox after the survivors' results it forwarded to the test
+        observer.replay([(0.0, incarnation, keys.results_for(incarnation, "sentinel"), b"")])
+        assert wait_for(
+            lambda: checkpoint_counter(run_dir, "rejected_malformed") >= 1, timeout=WAIT_S
+        ), "the learner did not count the test's malformed message"
+        learner.send_signal(signal.SIGINT)
+        code = learner.wait(timeout=WAIT_S)
+        worker_codes = [p.wait(timeout=60) for p in alive]
     finally:
+        if observer is not None:
+            observer.close()
         for p in [learner, *started]:
             if p.poll() is None:
                 p.kill()
@@ -113,7 +143,7 @@ def run_churn(
         "code": code,
         "summary": read_summary(run_dir),
         "rows": rows,
-        "kills": done,
+        "kills": len([e for e in events if e[1] == "kill"]),
         "kills_asked": kills,
         "events": events,
         "t_churn": t_churn,
@@ -121,7 +151,7 @@ def run_churn(
         "updates_at_churn_start": updates_at_churn_start,
         "updates_at_churn_end": updates_at_churn_end,
         "worker_codes": worker_codes,
-        "survivor_ids": {f"{socket.gethostname()}-{p.pid}-0" for p in alive},
+        "survivor_ids": survivors,
         "all_ids": {f"{socket.gethostname()}-{p.pid}-0" for p in started},
         "log_dir": log_dir,
     }
@@ -130,9 +160,9 @@ def run_churn(
 def check_churn(out: dict) -> None:
     """The scenario's claims about `out`; raises AssertionError naming the first that fails."""
     summary, rows = out["summary"], out["rows"]
-    assert out["kills"] == out["kills_asked"], "the run ended before the churn did"
+    assert out["kills"] == out["kills_asked"]
     assert out["code"] == 0
-    assert summary["completed"] is True and summary["stop_reason"] == "budget", summary
+    assert summary["stop_reason"] == "SIGINT", summary
     # updates went on through the churn and after it
     churn_updates = out["updates_at_churn_end"] - out["updates_at_churn_start"]
     assert churn_updates >= out["kills"], churn_updates

@@ -27,25 +27,22 @@ import json
 import signal
 import socket
 import subprocess
-import threading
 import time
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
 import pytest
-import zenoh
 
 from dfd.learner.batcher import Verdict
 from dfd.learner.options import LearnerOptions
 from dfd.learner.service import Learner
 from dfd.learner.state import load_state, save_state
-from dfd.protocol.keys import Keys, parse_results_key_worker
+from dfd.protocol.keys import Keys
 from dfd.protocol.records import Result, decode_results, encode_results, signed_seed
-from dfd.protocol.runconfig import decode_run_config
-from dfd.protocol.zenoh_config import build_config
 from tests.integration.helpers import (
     SMALL_NOISE,
+    Observer,
     free_port,
     learner_cmd,
     read_metrics,
@@ -131,61 +128,6 @@ def test_a_resumed_learner_is_exact_and_rejects_the_old_incarnation(tmp_path):
 
 
 # ====================================================================== real processes
-
-
-class Observer:
-    """A client session of the test that records every result message it sees, with a clock."""
-
-    def __init__(self, port: int, keys: Keys) -> None:
-        self.keys = keys
-        config = build_config(
-            mode="client", connect=(f"tcp/127.0.0.1:{port}",), connect_timeout_s=2.0
-        )
-        self.session = _open(config, timeout=60)
-        self.lock = threading.Lock()
-        self.messages: list[tuple[float, int, str, bytes]] = []
-        self._sub = self.session.declare_subscriber(keys.results_all, self._on_result)
-
-    def _on_result(self, sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
-        inc, _worker = parse_results_key_worker(key)
-        with self.lock:
-            self.messages.append((time.monotonic(), inc, key, sample.payload.to_bytes()))
-
-    def incarnation(self, timeout: float = 1.0) -> int | None:
-        for reply in self.session.get(self.keys.config, timeout=timeout):
-            if reply.ok is not None:
-                return decode_run_config(reply.ok.payload.to_bytes()).incarnation
-        return None
-
-    def since(self, t: float, incarnation: int) -> list[tuple[float, int, str, bytes]]:
-        with self.lock:
-            return [m for m in self.messages if m[0] >= t and m[1] == incarnation]
-
-    def replay(self, messages: list[tuple[float, int, str, bytes]]) -> None:
-        """Publish the messages again, as they were (not delivered to this session itself)."""
-        for _t, _inc, key, payload in messages:
-            self.session.put(
-                key,
-                payload,
-                congestion_control=zenoh.CongestionControl.BLOCK,
-                allowed_destination=zenoh.Locality.REMOTE,
-            )
-
-    def close(self) -> None:
-        self._sub.undeclare()
-        self.session.close()
-
-
-def _open(config: zenoh.Config, timeout: float) -> zenoh.Session:
-    deadline = time.monotonic() + timeout
-    while True:
-        try:
-            return zenoh.open(config)
-        except zenoh.ZError:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.2)
 
 
 def _learner_cmd(run_dir: Path, port: int, budget: int | str, *extra: str) -> list[str]:
