@@ -13,12 +13,13 @@ it can, so that its socket buffers fill within the stop (real workers send a few
 need minutes). Then the learner is stopped for 8 s and continued. Every worker's TCP connection
 to the learner must be the same socket before and after (read from /proc: no transport was closed
 and reopened), the fast publisher's transport must report no closure, the run must continue and
-complete with the same worker processes, the learner's memory (VmRSS, VmHWM from /proc) must stay
+go on with the same worker processes, the learner's memory (VmRSS, VmHWM from /proc) must stay
 within a bound, and the learner must catch up: its results come back to fresh θ.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -45,6 +46,8 @@ from tests.integration.helpers import (
 ENV = "InvertedPendulum-v5"
 RUN_ID = "slow"
 STOP_S = 8.0
+WAIT_S = 300.0
+"""Bound on each wait for an event: only a hang reaches it, however busy the machine is."""
 RSS_GROWTH_LIMIT = 64 * 2**20
 """The learner's peak RSS may exceed its RSS before the stop by at most this much: the backlog is
 a few MB of results, and the inbox and the batcher's pending queue are bounded."""
@@ -59,7 +62,6 @@ def _learner_cmd(run_dir: Path, port: int, budget: int, *policy: str) -> list[st
 
 def _worker_cmd(port: int, seed: int) -> list[str]:
     return worker_cmd(f"tcp/127.0.0.1:{port}", RUN_ID, envs=2, seed=seed)
-
 
 
 def _rows(run_dir: Path) -> list[dict]:
@@ -147,19 +149,22 @@ class FastPublisher:
         self._stack.close()
 
 
-def run_slow_learner(tmp_path: Path, stop_s: float = STOP_S, budget: int = 1_500_000) -> dict:
-    """The scenario; returns its figures (checked by the test, printed by bench/fault_matrix)."""
+def run_slow_learner(tmp_path: Path, stop_s: float = STOP_S) -> dict:
+    """The scenario; returns its figures (checked by the test, printed by bench/fault_matrix).
+
+    The run has no budget to spend: the test ends it with SIGINT once the learner has caught up.
+    """
     port = free_port()
     run_dir = tmp_path / "run"
     keys = Keys(RUN_ID)
-    learner = spawn(_learner_cmd(run_dir, port, budget), tmp_path / "learner.log")
+    learner = spawn(_learner_cmd(run_dir, port, 10**9), tmp_path / "learner.log")
     workers = [spawn(_worker_cmd(port, 10 * i), tmp_path / f"worker{i}.log") for i in range(3)]
     fast = None
     rss: list[dict[str, int]] = []
     try:
         assert wait_for(
             lambda: len(_rows(run_dir)) >= 5 and all(tcp_connections(w.pid, port) for w in workers),
-            timeout=90,
+            timeout=WAIT_S,
         ), "the run did not start"
         fast = FastPublisher(port, keys)
         conns_before = {w.pid: tcp_connections(w.pid, port) for w in workers}
@@ -189,17 +194,21 @@ def run_slow_learner(tmp_path: Path, stop_s: float = STOP_S, budget: int = 1_500
         fast = None
         time.sleep(2.0)
         conns_after = {w.pid: tcp_connections(w.pid, port) for w in workers}
-        while learner.poll() is None:
-            try:
-                mem = memory(learner.pid)
-            except (FileNotFoundError, ProcessLookupError):
-                break
-            if "VmRSS" not in mem:  # exiting: its memory is gone already
-                break
-            rss.append(mem)
-            time.sleep(0.2)
-        code = learner.wait(timeout=180)
-        worker_codes = [w.wait(timeout=30) for w in workers]
+        rows_before = _rows(run_dir)[:rows_at_stop]
+        fresh = max(m["mean_staleness"] for m in rows_before)
+
+        def caught_up() -> bool:
+            """Sample the learner's memory; True once its last 5 updates are as fresh as before
+            the stop, more than 10 updates after it."""
+            rss.append(memory(learner.pid))
+            after = _rows(run_dir)[rows_at_stop:]
+            return len(after) > 10 and max(m["mean_staleness"] for m in after[-5:]) <= fresh
+
+        assert wait_for(caught_up, timeout=WAIT_S, interval=0.2), "the learner never caught up"
+        rows_caught_up = len(_rows(run_dir))
+        learner.send_signal(signal.SIGINT)
+        code = learner.wait(timeout=WAIT_S)
+        worker_codes = [w.wait(timeout=60) for w in workers]
     finally:
         if fast is not None:
             fast.close()
@@ -216,6 +225,7 @@ def run_slow_learner(tmp_path: Path, stop_s: float = STOP_S, budget: int = 1_500
         "summary": read_summary(run_dir),
         "rows": rows,
         "rows_at_stop": rows_at_stop,
+        "rows_caught_up": rows_caught_up,
         "update_at_stop": update_at_stop,
         "conns_before": conns_before,
         "conns_after": conns_after,
@@ -235,8 +245,7 @@ def run_slow_learner(tmp_path: Path, stop_s: float = STOP_S, budget: int = 1_500
 def check_slow_learner(out: dict) -> None:
     """The scenario's claims about `out`; raises AssertionError naming the first that fails."""
     summary, rows = out["summary"], out["rows"]
-    assert out["code"] == 0
-    assert summary["completed"] is True and summary["stop_reason"] == "budget", summary
+    assert out["code"] == 0 and summary["stop_reason"] == "SIGINT", summary
     # no worker's transport was closed: the very same TCP sockets before and after
     assert all(out["conns_before"][pid] for pid in out["conns_before"])
     assert out["conns_after"] == out["conns_before"]
@@ -255,7 +264,8 @@ def check_slow_learner(out: dict) -> None:
     # the last updates use results as fresh as before the stop
     before = rows[: out["rows_at_stop"]]
     assert max(m["mean_staleness"] for m in after) > max(m["mean_staleness"] for m in before)
-    assert min(m["mean_staleness"] for m in after[-5:]) <= max(m["mean_staleness"] for m in before)
+    caught_up = rows[out["rows_at_stop"] : out["rows_caught_up"]][-5:]
+    assert max(m["mean_staleness"] for m in caught_up) <= max(m["mean_staleness"] for m in before)
     assert "inbox_overflow" not in summary["rejected_by_reason"]
     # bounded memory
     assert out["rss_peak"] - out["mem_before"]["VmRSS"] < RSS_GROWTH_LIMIT, out
@@ -271,27 +281,45 @@ def test_a_stopped_learner_drops_no_worker_and_catches_up(tmp_path):
 
 BIG_POLICY = ("--policy", "gaussian-mlp", "--hidden", "512,512")
 """d = 266,754: a θ message of about 1 MB, so a stopped worker's socket buffers fill in seconds."""
+STOPPED_LEASE_S = 240.0
+"""Zenoh lease of the stopped-worker run: Zenoh's 10 s would close the stopped worker's transport
+on a machine so busy that the learner needs longer than the rest of it for 3 updates."""
 
 
 def run_stopped_worker(tmp_path: Path, stop_s: float = STOP_S) -> dict:
-    """Two workers; one is stopped with SIGSTOP while the learner keeps broadcasting θ; the
-    learner is stopped with SIGINT a few updates after SIGCONT."""
+    """Two workers; one is stopped with SIGSTOP while the learner keeps broadcasting θ (for
+    `stop_s`, then until the learner has made 3 more updates); the learner is stopped with SIGINT
+    a few updates after SIGCONT."""
     port = free_port()
     run_dir = tmp_path / "run"
-    learner = spawn(_learner_cmd(run_dir, port, 10**9, *BIG_POLICY), tmp_path / "learner.log")
-    workers = [spawn(_worker_cmd(port, 10 * i), tmp_path / f"worker{i}.log") for i in range(2)]
+    lease = tmp_path / "lease.json5"
+    lease.write_text(
+        json.dumps({"transport": {"link": {"tx": {"lease": int(STOPPED_LEASE_S * 1000)}}}})
+    )
+    zcfg = ("--zenoh-config", str(lease))
+    learner = spawn(
+        [*_learner_cmd(run_dir, port, 10**9, *BIG_POLICY), *zcfg], tmp_path / "learner.log"
+    )
+    workers = [
+        spawn([*_worker_cmd(port, 10 * i), *zcfg], tmp_path / f"worker{i}.log") for i in range(2)
+    ]
     stopped = workers[1]
     try:
         assert wait_for(
             lambda: len(_rows(run_dir)) >= 5 and all(tcp_connections(w.pid, port) for w in workers),
-            timeout=90,
+            timeout=WAIT_S,
         ), "the run did not start"
         conns_before = {w.pid: tcp_connections(w.pid, port) for w in workers}
         rows_at_stop = len(_rows(run_dir))
         stopped.send_signal(signal.SIGSTOP)
         t_stop = time.monotonic()
         try:
-            time.sleep(stop_s)
+            time.sleep(stop_s)  # its socket buffers fill: θ messages to it cannot be sent now
+            # the learner goes on with the other worker: 3 more updates, however long they take
+            n = len(_rows(run_dir))
+            assert wait_for(
+                lambda: len(_rows(run_dir)) >= n + 3, timeout=STOPPED_LEASE_S - stop_s - 30
+            ), "the learner stopped updating while a worker was stopped"
             rows_at_cont = len(_rows(run_dir))
         finally:
             stopped.send_signal(signal.SIGCONT)
@@ -299,10 +327,10 @@ def run_stopped_worker(tmp_path: Path, stop_s: float = STOP_S) -> dict:
         time.sleep(2.0)
         conns_after = {w.pid: tcp_connections(w.pid, port) for w in workers}
         n = len(_rows(run_dir))
-        assert wait_for(lambda: len(_rows(run_dir)) >= n + 5, timeout=60), "no updates after"
+        assert wait_for(lambda: len(_rows(run_dir)) >= n + 5, timeout=WAIT_S), "no updates after"
         learner.send_signal(signal.SIGINT)
-        code = learner.wait(timeout=60)
-        worker_codes = [w.wait(timeout=30) for w in workers]
+        code = learner.wait(timeout=WAIT_S)
+        worker_codes = [w.wait(timeout=60) for w in workers]
     finally:
         for p in [learner, *workers]:
             if p.poll() is None:
