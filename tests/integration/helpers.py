@@ -221,13 +221,31 @@ class Observer:
         self.session = _open(config, timeout=60)
         self.lock = threading.Lock()
         self.messages: list[tuple[float, int, str, bytes]] = []
+        self.statuses: list[tuple[float, str]] = []  # (when, worker id) of each status report
         self._sub = self.session.declare_subscriber(keys.results_all, self._on_result)
+        self._status_sub = self.session.declare_subscriber(keys.status_all, self._on_status)
 
     def _on_result(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         inc, _worker = parse_results_key_worker(key)
         with self.lock:
             self.messages.append((time.monotonic(), inc, key, sample.payload.to_bytes()))
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        worker = self.keys.worker_id_of(sample.key_expr)
+        with self.lock:
+            self.statuses.append((time.monotonic(), worker))
+
+    def status_reporters(self, since: float = 0.0) -> set[str]:
+        """Workers whose status reports were seen from time `since` on."""
+        with self.lock:
+            return {w for t, w in self.statuses if t >= since}
+
+    def send_sentinel(self, incarnation: int) -> None:
+        """A malformed result message (`rejected_malformed` + 1 at the learner) after everything
+        this session has seen: once a checkpoint counts it, the learner has drained the messages
+        it forwarded here before it."""
+        self.replay([(0.0, incarnation, self.keys.results_for(incarnation, "sentinel"), b"")])
 
     def incarnation(self, timeout: float = 1.0) -> int | None:
         for reply in self.session.get(self.keys.config, timeout=timeout):
@@ -256,6 +274,7 @@ class Observer:
             )
 
     def close(self) -> None:
+        self._status_sub.undeclare()
         self._sub.undeclare()
         self.session.close()
 

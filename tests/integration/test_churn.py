@@ -124,7 +124,7 @@ def run_churn(tmp_path: Path, kills: int = 8, workers: int = 3, seed: int = 0) -
         ), "the survivors' results never reached the learner"
         # then a malformed message of the test: counted in a checkpoint, it was drained from
         # the learner's inbox after the survivors' results it forwarded to the test
-        observer.replay([(0.0, incarnation, keys.results_for(incarnation, "sentinel"), b"")])
+        observer.send_sentinel(incarnation)
         assert wait_for(
             lambda: checkpoint_counter(run_dir, "rejected_malformed") >= 1, timeout=WAIT_S
         ), "the learner did not count the test's malformed message"

@@ -4,15 +4,18 @@ from __future__ import annotations
 
 import re
 import signal
+import socket
 import subprocess
 import sys
-import time
 
 import pytest
 import tomllib
 
+from dfd.protocol.keys import Keys
 from tests.integration.helpers import (
     SMALL_NOISE,
+    Observer,
+    checkpoint_counter,
     cli,
     free_port,
     read_metrics,
@@ -21,6 +24,8 @@ from tests.integration.helpers import (
     wait_for,
 )
 
+WAIT_S = 300.0
+"""Bound on each wait for an event: only a hang reaches it, however busy the machine is."""
 METRIC_FIELDS = {
     "update",
     "timesteps",
@@ -86,19 +91,31 @@ def test_serve_with_local_workers_and_a_late_worker(tmp_path):
         start_new_session=True,
     )
     late = None
+    observer = None
     try:
         assert wait_for(
             lambda: (run_dir / "metrics.jsonl").exists() and len(read_metrics(run_dir)) >= 3,
-            timeout=120,
+            timeout=WAIT_S,
         ), "no updates"
+        observer = Observer(port, Keys("run"))  # the run id: the run dir's name
+        incarnation = observer.incarnation(timeout=10.0)
+        assert incarnation is not None, "the learner's config queryable never answered"
         # a worker that joins later needs nothing but the address (run id discovered)
         late = subprocess.Popen(
-            cli("dfd-worker", "--connect", f"tcp/127.0.0.1:{port}", "--procs", "1",
-                "--envs-per-proc", "2"),
+            cli(
+                "dfd-worker",
+                "--connect",
+                f"tcp/127.0.0.1:{port}",
+                "--procs",
+                "1",
+                "--envs-per-proc",
+                "2",
+            ),
             stdout=(tmp_path / "late.log").open("w"),
             stderr=subprocess.STDOUT,
             start_new_session=True,
         )
+        late_id = f"{socket.gethostname()}-{late.pid}-0"
 
         # once the learner has seen the third worker for a few updates, stop it like a user would
         def joined() -> bool:
@@ -107,20 +124,33 @@ def test_serve_with_local_workers_and_a_late_worker(tmp_path):
                 tmp_path, "late"
             )
 
-        if not wait_for(joined, timeout=120):
+        if not wait_for(joined, timeout=WAIT_S):
             terminate(late)
             raise AssertionError(f"the late worker never showed up: {_log(tmp_path, 'late')}")
-        # its engine runs: give it a few more updates' worth of episodes, and time for a
-        # status report (every 2 s)
-        n, t_join = len(read_metrics(run_dir)), time.monotonic()
-        assert wait_for(lambda: len(read_metrics(run_dir)) >= n + 30, timeout=60)
-        time.sleep(max(0.0, t_join + 3.0 - time.monotonic()))
+        # its engine runs: a few more updates, its results, and a status report of each local
+        # worker; a malformed message of the test, counted in a checkpoint, was drained from the
+        # learner's inbox after all of them
+        n = len(read_metrics(run_dir))
+        assert wait_for(
+            lambda: (
+                len(read_metrics(run_dir)) >= n + 30
+                and observer.of_worker(late_id) > 0
+                and len(observer.status_reporters() - {late_id}) >= 2
+            ),
+            timeout=WAIT_S,
+        ), f"no results of the late worker, or no status reports: {observer.status_reporters()}"
+        observer.send_sentinel(incarnation)
+        assert wait_for(
+            lambda: checkpoint_counter(run_dir, "rejected_malformed") >= 1, timeout=WAIT_S
+        ), "the learner did not count the test's malformed message"
         learner.send_signal(signal.SIGINT)
-        assert learner.wait(timeout=60) == 0, _log(tmp_path, "learner")
+        assert learner.wait(timeout=WAIT_S) == 0, _log(tmp_path, "learner")
         # the late worker exits on the learner's end-of-run message
-        assert late.wait(timeout=60) == 0, _log(tmp_path, "late")
+        assert late.wait(timeout=WAIT_S) == 0, _log(tmp_path, "late")
         late_out = _log(tmp_path, "late")
     finally:
+        if observer is not None:
+            observer.close()
         for p in (learner, late):
             if p is not None and p.poll() is None:
                 terminate(p)
@@ -138,9 +168,8 @@ def test_serve_with_local_workers_and_a_late_worker(tmp_path):
     assert sent and int(sent[-1]) > 0, late_out
     assert summary["results_by_worker"] and len(summary["results_by_worker"]) == 3
     assert all(n > 0 for n in summary["results_by_worker"].values())
-    # the local worker processes reported their busy fraction and resident memory (the late
-    # one's reports may still wait in the learner's inbox behind results when it stops: with
-    # 15-step episodes 32 envs send results faster than the learner takes them in)
+    # the local worker processes reported their busy fraction and resident memory (the test
+    # waited for their reports; the late one's may not have been sent yet)
     status = summary["worker_status"]
     assert set(status) <= set(summary["results_by_worker"]), status
     local = [w for w in status.values() if w["envs"] == 16]  # the late one: --envs-per-proc 2
@@ -170,20 +199,19 @@ def _log(tmp_path, name: str) -> str:
     ],
 )
 def test_invalid_options_exit_2_with_one_line(tmp_path, args, message):
-    t0 = time.monotonic()
+    # the timeout only bounds a hang (workers spawned, a learner serving)
     out = subprocess.run(
         cli(
             "dfd-learner", "serve", "--run-dir", str(tmp_path / "r"), "--local-workers", "2", *args
         ),
         capture_output=True,
         text=True,
-        timeout=60,
+        timeout=WAIT_S,
     )
     assert out.returncode == 2, out.stderr
     lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and message in lines[0], out.stderr
     assert not (tmp_path / "r").exists(), "nothing may be created for invalid options"
-    assert time.monotonic() - t0 < 60
 
 
 def test_options_from_toml_env_and_flags(tmp_path):

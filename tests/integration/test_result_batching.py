@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import logging
 import re
-import time
 
+from dfd.learner.service import Learner
 from tests.integration.helpers import (
     LearnerThread,
     WorkerThread,
@@ -22,11 +22,27 @@ from tests.integration.helpers import (
     worker_options,
 )
 
+WAIT_S = 300.0
+"""Bound on each wait for an event: only a hang reaches it, however busy the machine is."""
 EXIT_LINE = re.compile(r"exits: (\d+) episodes, (\d+) results sent in (\d+) messages")
 
 
-def test_results_are_batched_and_all_reach_the_learner(tmp_path, caplog):
+def _received(learner: Learner) -> int:
+    """Results the learner has taken in or rejected (read from another thread: a snapshot)."""
+    return sum(dict(learner.results_by_worker).values()) + sum(dict(learner.rejected).values())
+
+
+def test_results_are_batched_and_all_reach_the_learner(tmp_path, caplog, monkeypatch):
     caplog.set_level(logging.INFO, logger="dfd.worker.service")
+    # the learner `serve` runs here, kept so that the test can see its counters
+    created: list[Learner] = []
+    create = Learner.create
+
+    def create_and_keep(*args, **kwargs) -> Learner:
+        created.append(create(*args, **kwargs))
+        return created[-1]
+
+    monkeypatch.setattr(Learner, "create", create_and_keep)
     port = free_port()
     opts = learner_options(
         tmp_path, port, total_timesteps=10**9, batch_size=20, policy="linear", eval_every=10**6
@@ -36,16 +52,18 @@ def test_results_are_batched_and_all_reach_the_learner(tmp_path, caplog):
     try:
         metrics = tmp_path / "run" / "metrics.jsonl"
         assert wait_for(lambda: metrics.exists() and len(metrics.read_text().splitlines()) > 30,
-                        timeout=90), "no updates"  # fmt: skip
+                        timeout=WAIT_S), "no updates"  # fmt: skip
         worker.stop()
-        # the worker is gone; give its last message time to arrive before the learner stops
-        time.sleep(2.0)
+        lines = [m for r in caplog.records if (m := EXIT_LINE.search(r.getMessage()))]
+        assert len(lines) == 1, "the worker logged no exit line"
+        episodes, sent, messages = (int(g) for g in lines[0].groups())
+        # the worker is gone; the learner stops once it has taken in as many results as were sent
+        # (on a busy machine its last messages can take a while to be drained)
+        (running,) = created
+        wait_for(lambda: _received(running) >= sent, timeout=WAIT_S)
     finally:
         learner.stop_event.set()
-        assert learner.join(timeout=60) == 0
-    lines = [m for r in caplog.records if (m := EXIT_LINE.search(r.getMessage()))]
-    assert len(lines) == 1, "the worker logged no exit line"
-    episodes, sent, messages = (int(g) for g in lines[0].groups())
+        assert learner.join(timeout=WAIT_S) == 0
     assert sent == episodes > 100
     assert messages < sent / 3, (messages, sent)  # several episodes per message
     summary = read_summary(tmp_path / "run")

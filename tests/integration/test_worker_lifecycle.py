@@ -18,11 +18,24 @@ from tests.integration.helpers import (
     wait_for,
 )
 
+WAIT_S = 300.0
+"""Bound on each wait for an event: only a hang reaches it, however busy the machine is."""
+EXIT_S = 60.0
+"""Bound on a process's exit once it is told to stop: only a hang reaches it."""
+
 
 def _worker(tmp_path, port: int, *extra: str) -> subprocess.Popen:
     return subprocess.Popen(
-        cli("dfd-worker", "--connect", f"tcp/127.0.0.1:{port}", "--run-id", "test", "--procs", "1",
-            *extra),
+        cli(
+            "dfd-worker",
+            "--connect",
+            f"tcp/127.0.0.1:{port}",
+            "--run-id",
+            "test",
+            "--procs",
+            "1",
+            *extra,
+        ),
         stdout=(tmp_path / "worker.log").open("w"),
         stderr=subprocess.STDOUT,
         start_new_session=True,
@@ -36,13 +49,12 @@ def test_worker_without_learner_waits_and_exits_on_signal(tmp_path, sig, procs):
     proc = _worker(tmp_path, port, "--procs", procs)
     try:
         assert wait_for(
-            lambda: "waiting for the learner" in (tmp_path / "worker.log").read_text(), timeout=30
+            lambda: "waiting for the learner" in (tmp_path / "worker.log").read_text(),
+            timeout=WAIT_S,
         ), (tmp_path / "worker.log").read_text()
-        t0 = time.monotonic()
         proc.send_signal(sig)
-        code = proc.wait(timeout=15)
+        code = proc.wait(timeout=EXIT_S)
         assert code == 0, (tmp_path / "worker.log").read_text()
-        assert time.monotonic() - t0 < 15
     finally:
         if proc.poll() is None:
             terminate(proc)
@@ -52,7 +64,7 @@ def test_worker_gives_up_after_wait_s(tmp_path):
     port = free_port()
     proc = _worker(tmp_path, port, "--wait-s", "3")
     try:
-        assert proc.wait(timeout=30) == 1
+        assert proc.wait(timeout=WAIT_S) == 1
     finally:
         if proc.poll() is None:
             terminate(proc)
@@ -65,12 +77,13 @@ def test_worker_started_before_the_learner_joins_when_it_comes(tmp_path):
     proc = _worker(tmp_path, port, "--envs-per-proc", "2")
     try:
         assert wait_for(
-            lambda: "waiting for the learner" in (tmp_path / "worker.log").read_text(), timeout=30
+            lambda: "waiting for the learner" in (tmp_path / "worker.log").read_text(),
+            timeout=WAIT_S,
         )
         opts = learner_options(tmp_path, port, total_timesteps=10_000, policy="linear")
         learner = LearnerThread(opts).start()
-        assert learner.join(timeout=120) == 0
-        assert proc.wait(timeout=30) == 0  # the end-of-run message
+        assert learner.join(timeout=WAIT_S) == 0
+        assert proc.wait(timeout=EXIT_S) == 0  # the end-of-run message
     finally:
         if proc.poll() is None:
             terminate(proc)
@@ -118,10 +131,10 @@ def test_worker_pauses_while_the_learner_is_gone_and_resumes_with_it(tmp_path):
     worker = _worker(tmp_path, port, "--envs-per-proc", "2", "--pause-after-s", "3")
     wlog = tmp_path / "worker.log"
     try:
-        assert wait_for(lambda: " on run " in wlog.read_text(), timeout=60), wlog.read_text()
+        assert wait_for(lambda: " on run " in wlog.read_text(), timeout=WAIT_S), wlog.read_text()
         learner.send_signal(signal.SIGKILL)
         learner.wait(timeout=10)
-        assert wait_for(lambda: "pausing until it is back" in wlog.read_text(), timeout=30)
+        assert wait_for(lambda: "pausing until it is back" in wlog.read_text(), timeout=WAIT_S)
         before = _cpu_s(worker.pid)
         time.sleep(3.0)
         idle_cpu = _cpu_s(worker.pid) - before
@@ -129,10 +142,12 @@ def test_worker_pauses_while_the_learner_is_gone_and_resumes_with_it(tmp_path):
         learner = subprocess.Popen(
             [*learner_cmd, "--resume"], stdout=log, stderr=subprocess.STDOUT, start_new_session=True
         )
-        assert wait_for(lambda: "resuming" in wlog.read_text(), timeout=60), wlog.read_text()
+        assert wait_for(lambda: "resuming" in wlog.read_text(), timeout=WAIT_S), wlog.read_text()
+        # stepping again: it uses a CPU second (within 2 s on an idle machine, later on a busy one)
         before = _cpu_s(worker.pid)
-        time.sleep(2.0)
-        assert _cpu_s(worker.pid) - before > 1.0, "the worker did not start stepping again"
+        assert wait_for(lambda: _cpu_s(worker.pid) - before > 1.0, timeout=WAIT_S), (
+            "the worker did not start stepping again"
+        )
     finally:
         for p in (learner, worker):
             if p.poll() is None:
@@ -168,12 +183,12 @@ def test_a_worker_whose_noise_table_differs_refuses_the_run(tmp_path):
         env={**os.environ, "DFD_NOISE_DIR": str(noise_dir)},
     )  # fmt: skip
     try:
-        assert proc.wait(timeout=60) == 1, (tmp_path / "worker.log").read_text()
+        assert proc.wait(timeout=WAIT_S) == 1, (tmp_path / "worker.log").read_text()
     finally:
         if proc.poll() is None:
             terminate(proc)
         learner.stop_event.set()
-        assert learner.join(timeout=60) == 0
+        assert learner.join(timeout=WAIT_S) == 0
     log = (tmp_path / "worker.log").read_text()
     assert "noise table" in log and "is not the learner's" in log, log
     assert good.digest() in log
