@@ -11,7 +11,8 @@ from __future__ import annotations
 import json
 import socket
 import threading
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager
 
 import zenoh
@@ -19,6 +20,32 @@ import zenoh
 from .support import REPO
 
 ROUTER_CONFIG = REPO / "deploy/zenoh/router.json5"
+WAIT_S = 120.0
+"""Bound on each wait for a route or a message: only a hang reaches it, however busy the machine."""
+
+
+def _until(pred: Callable[[], bool], timeout: float = WAIT_S) -> bool:
+    """Poll `pred` every 10 ms until it holds or `timeout` seconds have passed."""
+    deadline = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
+def _recv(sub: zenoh.Subscriber) -> zenoh.Sample:
+    """The next sample of a channel subscriber, within WAIT_S."""
+    got: list[zenoh.Sample] = []
+
+    def arrived() -> bool:
+        sample = sub.try_recv()
+        if sample is not None:
+            got.append(sample)
+        return bool(got)
+
+    assert _until(arrived), "no sample arrived"
+    return got[0]
 
 
 def free_port() -> int:
@@ -85,14 +112,10 @@ def test_block_puts_pass_the_router_complete_and_in_order() -> None:
                 "dfd/topology/results/1", congestion_control=zenoh.CongestionControl.BLOCK
             )
             # Declarations travel through the router too; wait until the route exists.
-            for _ in range(200):
-                if pub.matching_status.matching:
-                    break
-                threading.Event().wait(0.01)
-            assert pub.matching_status.matching
+            assert _until(lambda: pub.matching_status.matching)
             for i in range(n):
                 pub.put(i.to_bytes(4, "little") + bytes(28))
-            assert done.wait(30), f"{len(got)} of {n} puts arrived"
+            assert done.wait(WAIT_S), f"{len(got)} of {n} puts arrived"
             assert got == list(range(n))
 
             # A θ message for d = 10^6 float32 parameters is about 4 MB: fragmented on the way.
@@ -100,7 +123,7 @@ def test_block_puts_pass_the_router_complete_and_in_order() -> None:
             learner.put(
                 "dfd/topology/theta", theta, congestion_control=zenoh.CongestionControl.BLOCK
             )
-            assert big.recv().payload.to_bytes() == theta
+            assert _recv(big).payload.to_bytes() == theta
         finally:
             sub.undeclare()
             big.undeclare()
@@ -115,11 +138,12 @@ def test_queries_pass_the_router() -> None:
         queryable = learner.declare_queryable("dfd/topology/config", answer)
         try:
             replies = []
-            for _ in range(200):
-                replies = [r.ok for r in worker.get("dfd/topology/config", timeout=2.0)]
-                if replies:
-                    break
-                threading.Event().wait(0.01)
+
+            def answered() -> bool:
+                replies[:] = [r.ok for r in worker.get("dfd/topology/config", timeout=2.0)]
+                return bool(replies)
+
+            assert _until(answered), "the query was never answered"
             assert [r.payload.to_bytes() for r in replies] == [b"config for dfd/topology/config"]
         finally:
             queryable.undeclare()
@@ -130,17 +154,11 @@ def test_nothing_passes_once_the_router_is_gone() -> None:
         sub = learner.declare_subscriber("dfd/topology/theta", zenoh.handlers.FifoChannel(16))
         try:
             pub = worker.declare_publisher("dfd/topology/theta")
-            for _ in range(200):
-                if pub.matching_status.matching:
-                    break
-                threading.Event().wait(0.01)
+            assert _until(lambda: pub.matching_status.matching)
             pub.put(b"before")
-            assert sub.recv().payload.to_bytes() == b"before"
+            assert _recv(sub).payload.to_bytes() == b"before"
             router.close()
-            for _ in range(200):
-                if not pub.matching_status.matching:
-                    break
-                threading.Event().wait(0.01)
+            _until(lambda: not pub.matching_status.matching)
             # Clients have no link to each other, so without the router there is no route.
             assert not pub.matching_status.matching
             pub.put(b"after")

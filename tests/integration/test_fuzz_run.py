@@ -58,6 +58,10 @@ RUN_ID = "fuzz"
 ENV = "InvertedPendulum-v5"
 OBS_DIM, ACT_DIM, MAX_EPISODE_STEPS = 4, 1, 1000
 FUTURE_UPDATE = 10**9
+WAIT_S = 300.0
+"""Bound on each wait for an event: only a hang reaches it, however busy the machine is."""
+RUN_S = 900.0
+"""Bound on the whole run (about 30 s on an idle 2-core machine): only a hang reaches it."""
 """Updates from here on are in every learner's future in a test run (it makes < 10^4 updates)."""
 INT64_MAX = 2**63 - 1
 
@@ -520,9 +524,9 @@ def run_fuzzed(tmp_path: Path, n_payloads: int, budget: int, seed: int = 0) -> d
         config = build_config(
             mode="client", connect=(f"tcp/127.0.0.1:{port}",), connect_timeout_s=2.0
         )
-        session = _open_when_listening(config, procs[0], timeout=60)
+        session = _open_when_listening(config, procs[0], timeout=WAIT_S)
         cfg = None
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + WAIT_S
         while cfg is None and time.monotonic() < deadline:
             cfg = fetch_run_config(session, keys)
         assert cfg is not None, "the learner's config queryable never answered"
@@ -540,19 +544,19 @@ def run_fuzzed(tmp_path: Path, n_payloads: int, budget: int, seed: int = 0) -> d
                 )
             )
         # fuzz a run that is training, not one that is starting
-        assert wait_for(lambda: _updates(run_dir) >= 1, timeout=60, interval=0.02), "no updates"
+        assert wait_for(lambda: _updates(run_dir) >= 1, timeout=WAIT_S, interval=0.02), "no updates"
         updates_before = _updates(run_dir)
         t0 = time.monotonic()
         publish_all(session, sends)
         # a query answered after the puts on the same link means they all reached the learner
-        assert fetch_run_config(session, keys, timeout=10) is not None
+        assert fetch_run_config(session, keys, timeout=WAIT_S) is not None
         fuzz_s = time.monotonic() - t0
         updates_synced = _updates(run_dir)
         session.close()
         session = None
-        assert procs[0].wait(timeout=180) == 0, _tail(tmp_path / "learner.log")
+        assert procs[0].wait(timeout=RUN_S) == 0, _tail(tmp_path / "learner.log")
         for p in procs[1:]:
-            p.wait(timeout=30)
+            p.wait(timeout=60)
     finally:
         if session is not None:
             session.close()

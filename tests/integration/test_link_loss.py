@@ -3,9 +3,10 @@
 Three test hosts (network namespaces on one bridge, tests/netns.py): the learner on one, a worker
 on each of the two others, over TCP as on real machines. Once both workers' results are in, one
 worker host's link goes down for 15 s (longer than Zenoh's 10 s lease, so both ends give the
-connection up) and comes back. The learner must go on updating from the other worker meanwhile
-(paper, section "DFD Implementation": no update waits for a particular worker), and the cut
-worker must reconnect on its own and have its results used again, without being restarted.
+connection up), and until the learner has made an update without that worker, and comes back.
+The learner must go on updating from the other worker meanwhile (paper, section "DFD
+Implementation": no update waits for a particular worker), and the cut worker must reconnect on
+its own and have its results used again, without being restarted.
 
 A small recorder process on the learner's host subscribes to the results keys and writes one
 line per message (wall time, worker, records), so the test can tell results sent before the cut
@@ -34,6 +35,8 @@ ENV = "InvertedPendulum-v5"
 RUN_ID = "linkloss"
 PORT = 7447  # inside the lab's own namespaces
 CUT_S = 15.0
+WAIT_S = 300.0
+"""Bound on each wait for an event: only a hang reaches it, however busy the machine is."""
 
 RECORDER = r"""
 import json, signal, sys, threading, time
@@ -114,7 +117,7 @@ def run_link_loss(lab: NetnsLab, tmp_path: Path, cut_s: float = CUT_S) -> dict:
 
     learner = start(server, _learner_cmd(run_dir, endpoint), "learner")
     recorder = start(server, [sys.executable, "-c", RECORDER, endpoint, RUN_ID, str(record)], "rec")
-    assert wait_for(lambda: "ready" in (tmp_path / "rec.log").read_text(), timeout=60), (
+    assert wait_for(lambda: "ready" in (tmp_path / "rec.log").read_text(), timeout=WAIT_S), (
         "the recorder did not start"
     )
     assert recorder.poll() is None
@@ -130,27 +133,33 @@ def run_link_loss(lab: NetnsLab, tmp_path: Path, cut_s: float = CUT_S) -> dict:
             m["n"] for m in _read_lines(record) if m["worker"] == ids[name] and m["t"] > after
         )
 
-    assert wait_for(lambda: seen("kept") > 0 and seen("cut") > 0, timeout=90), (
+    assert wait_for(lambda: seen("kept") > 0 and seen("cut") > 0, timeout=WAIT_S), (
         "the workers' results never arrived"
     )
-    assert wait_for(lambda: len(_rows(run_dir)) >= 3, timeout=60)
+    assert wait_for(lambda: len(_rows(run_dir)) >= 3, timeout=WAIT_S)
     rows_at_cut = len(_rows(run_dir))
     with cut.link_down():
         t_cut = time.time()
         time.sleep(cut_s)
+        # down until the learner has made an update without the cut worker (its lease ran out
+        # after 10 s; the next update may come later on a busy machine)
+        gone = wait_for(
+            lambda: 1 in [m["workers"] for m in _rows(run_dir)[rows_at_cut:]], timeout=WAIT_S
+        )
         rows_at_restore = len(_rows(run_dir))
+    assert gone, _diagnosis(tmp_path, run_dir, workers["cut"], "the cut worker was never missed")
     t_restore = time.time()
     # the cut worker's first results after the link came back
-    back = wait_for(lambda: seen("cut", after=t_restore) > 0, timeout=90, interval=0.2)
+    back = wait_for(lambda: seen("cut", after=t_restore) > 0, timeout=WAIT_S, interval=0.2)
     t_back = time.time()
     assert back, _diagnosis(
         tmp_path, run_dir, workers["cut"], "the cut worker's results never came back"
     )
     rows_at_back = len(_rows(run_dir))
-    assert wait_for(lambda: len(_rows(run_dir)) >= rows_at_back + 5, timeout=60)
+    assert wait_for(lambda: len(_rows(run_dir)) >= rows_at_back + 5, timeout=WAIT_S)
     learner.send_signal(signal.SIGINT)
-    code = learner.wait(timeout=60)
-    worker_codes = {name: p.wait(timeout=30) for name, p in workers.items()}
+    code = learner.wait(timeout=WAIT_S)
+    worker_codes = {name: p.wait(timeout=60) for name, p in workers.items()}
     rows = _rows(run_dir)
     return {
         "code": code,

@@ -44,7 +44,7 @@ def test_learner_and_workers_as_clients_of_a_router(tmp_path):
             WorkerThread(worker_options(port, envs_per_proc=2, seed=i), i).start() for i in range(2)
         ]
         try:
-            assert learner.join(timeout=120) == 0
+            assert learner.join(timeout=600) == 0  # only a hang: about 5 s on an idle machine
         finally:
             for w in workers:
                 w.stop()

@@ -60,7 +60,8 @@ def test_learner_and_two_workers_train(tmp_path, method, budget, threshold):
         for i in range(2)
     ]
     try:
-        assert learner.join(timeout=240) == 0
+        # the bound only catches a hang: 20-50 s on an idle 2-core machine, more on a busy one
+        assert learner.join(timeout=900) == 0
     finally:
         for w in workers:
             w.stop()

@@ -336,10 +336,11 @@ def test_worker_started_before_learner_waits_and_reconnects(free_port: int) -> N
         sessions.append(learner)
         inbox = Inbox()
         learner.declare_subscriber("dfd/t/results/1", inbox)
-        thread.join(15)
+        thread.join(60)
         assert not thread.is_alive() and not errors and opened, errors
         worker = opened[0]
-        assert put_until_received(worker, "dfd/t/results/1", inbox, 5.0)
+        # the bounds only catch a hang: a busy machine takes longer to route the first put
+        assert put_until_received(worker, "dfd/t/results/1", inbox, 60.0)
 
         learner.close()
         sessions.remove(learner)
@@ -347,7 +348,7 @@ def test_worker_started_before_learner_waits_and_reconnects(free_port: int) -> N
         sessions.append(learner)
         inbox = Inbox()
         learner.declare_subscriber("dfd/t/results/1", inbox)
-        assert put_until_received(worker, "dfd/t/results/1", inbox, 10.0)
+        assert put_until_received(worker, "dfd/t/results/1", inbox, 60.0)
     finally:
         thread.join(20)
         for s in opened + sessions:
