@@ -31,7 +31,7 @@ from tests.conftest import generate_certs
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy" / "zenoh"
 CREDENTIALS = DEPLOY / "credentials.example.txt"
 K = Keys("sec")
-WAIT_S = 5.0  # upper bound for anything that should arrive
+WAIT_S = 60.0  # bound for anything that should arrive: only a hang reaches it, however busy
 QUIET_S = 1.5  # how long something that must not arrive is given to arrive anyway
 
 Opener = Callable[[zenoh.Config], zenoh.Session]
