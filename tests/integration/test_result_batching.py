@@ -1,4 +1,4 @@
-"""Workers send the results of ~10 ms per message, and none is lost on the way out.
+"""Workers send several results per message, and none is lost on the way out.
 
 A real learner and one real worker over Zenoh/TCP on 127.0.0.1, InvertedPendulum-v5 at its initial
 policy (episodes of a handful of steps, so many end every millisecond). The worker is stopped
@@ -12,6 +12,7 @@ import logging
 import re
 
 from dfd.learner.service import Learner
+from dfd.worker.service import RESULTS_PER_UPDATE
 from tests.integration.helpers import (
     LearnerThread,
     WorkerThread,
@@ -34,6 +35,7 @@ def _received(learner: Learner) -> int:
 
 def test_results_are_batched_and_all_reach_the_learner(tmp_path, caplog, monkeypatch):
     caplog.set_level(logging.INFO, logger="dfd.worker.service")
+    batch_size = 20
     # the learner `serve` runs here, kept so that the test can see its counters
     created: list[Learner] = []
     create = Learner.create
@@ -45,7 +47,12 @@ def test_results_are_batched_and_all_reach_the_learner(tmp_path, caplog, monkeyp
     monkeypatch.setattr(Learner, "create", create_and_keep)
     port = free_port()
     opts = learner_options(
-        tmp_path, port, total_timesteps=10**9, batch_size=20, policy="linear", eval_every=10**6
+        tmp_path,
+        port,
+        total_timesteps=10**9,
+        batch_size=batch_size,
+        policy="linear",
+        eval_every=10**6,
     )
     learner = LearnerThread(opts).start()
     worker = WorkerThread(worker_options(port, envs_per_proc=4, seed=1)).start()
@@ -65,7 +72,12 @@ def test_results_are_batched_and_all_reach_the_learner(tmp_path, caplog, monkeyp
         learner.stop_event.set()
         assert learner.join(timeout=WAIT_S) == 0
     assert sent == episodes > 100
-    assert messages < sent / 3, (messages, sent)  # several episodes per message
+    # several episodes per message: sends wait for a tenth of the learner's time per update
+    # (RESULTS_PER_UPDATE), which holds about batch_size / 10 = 2 results whatever the machine's
+    # speed (more when the 25 ms cap binds: an idle machine gets 3 or more); at least 4 per 3
+    # messages allows for the smoothing of that time
+    assert batch_size / RESULTS_PER_UPDATE == 2
+    assert messages < 0.75 * sent, (messages, sent)
     summary = read_summary(tmp_path / "run")
     received = sum(summary["results_by_worker"].values()) + sum(
         summary["rejected_by_reason"].values()
