@@ -197,15 +197,20 @@ def run_slow_learner(tmp_path: Path, stop_s: float = STOP_S) -> dict:
         rows_before = _rows(run_dir)[:rows_at_stop]
         fresh = max(m["mean_staleness"] for m in rows_before)
 
+        seen: list[int] = []  # rows when the learner had caught up
+
         def caught_up() -> bool:
             """Sample the learner's memory; True once its last 5 updates are as fresh as before
             the stop, more than 10 updates after it."""
             rss.append(memory(learner.pid))
-            after = _rows(run_dir)[rows_at_stop:]
-            return len(after) > 10 and max(m["mean_staleness"] for m in after[-5:]) <= fresh
+            rows = _rows(run_dir)
+            after = rows[rows_at_stop:]
+            if len(after) > 10 and max(m["mean_staleness"] for m in after[-5:]) <= fresh:
+                seen.append(len(rows))
+            return bool(seen)
 
         assert wait_for(caught_up, timeout=WAIT_S, interval=0.2), "the learner never caught up"
-        rows_caught_up = len(_rows(run_dir))
+        rows_caught_up = seen[0]
         learner.send_signal(signal.SIGINT)
         code = learner.wait(timeout=WAIT_S)
         worker_codes = [w.wait(timeout=60) for w in workers]
