@@ -282,10 +282,6 @@ def _min_update(payload: bytes) -> int:
     return min(r.update for r in decode_results(payload))
 
 
-def _max_update(payload: bytes) -> int:
-    return max(r.update for r in decode_results(payload))
-
-
 def _tail(path: Path, n: int = 30) -> str:
     return "\n".join(path.read_text().splitlines()[-n:])
 
