@@ -1,4 +1,4 @@
-"""Workers send the results of ~10 ms per message, and none is lost on the way out.
+"""Workers send several results per message, and none is lost on the way out.
 
 A real learner and one real worker over Zenoh/TCP on 127.0.0.1, InvertedPendulum-v5 at its initial
 policy (episodes of a handful of steps, so many end every millisecond). The worker is stopped
@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import logging
 import re
-import time
 
+from dfd.learner.service import Learner
+from dfd.worker.service import RESULTS_PER_UPDATE
 from tests.integration.helpers import (
     LearnerThread,
     WorkerThread,
@@ -22,32 +23,61 @@ from tests.integration.helpers import (
     worker_options,
 )
 
+WAIT_S = 300.0
+"""Bound on each wait for an event: only a hang reaches it, however busy the machine is."""
 EXIT_LINE = re.compile(r"exits: (\d+) episodes, (\d+) results sent in (\d+) messages")
 
 
-def test_results_are_batched_and_all_reach_the_learner(tmp_path, caplog):
+def _received(learner: Learner) -> int:
+    """Results the learner has taken in or rejected (read from another thread: a snapshot)."""
+    return sum(dict(learner.results_by_worker).values()) + sum(dict(learner.rejected).values())
+
+
+def test_results_are_batched_and_all_reach_the_learner(tmp_path, caplog, monkeypatch):
     caplog.set_level(logging.INFO, logger="dfd.worker.service")
+    batch_size = 20
+    # the learner `serve` runs here, kept so that the test can see its counters
+    created: list[Learner] = []
+    create = Learner.create
+
+    def create_and_keep(*args, **kwargs) -> Learner:
+        created.append(create(*args, **kwargs))
+        return created[-1]
+
+    monkeypatch.setattr(Learner, "create", create_and_keep)
     port = free_port()
     opts = learner_options(
-        tmp_path, port, total_timesteps=10**9, batch_size=20, policy="linear", eval_every=10**6
+        tmp_path,
+        port,
+        total_timesteps=10**9,
+        batch_size=batch_size,
+        policy="linear",
+        eval_every=10**6,
     )
     learner = LearnerThread(opts).start()
     worker = WorkerThread(worker_options(port, envs_per_proc=4, seed=1)).start()
     try:
         metrics = tmp_path / "run" / "metrics.jsonl"
         assert wait_for(lambda: metrics.exists() and len(metrics.read_text().splitlines()) > 30,
-                        timeout=90), "no updates"  # fmt: skip
+                        timeout=WAIT_S), "no updates"  # fmt: skip
         worker.stop()
-        # the worker is gone; give its last message time to arrive before the learner stops
-        time.sleep(2.0)
+        lines = [m for r in caplog.records if (m := EXIT_LINE.search(r.getMessage()))]
+        assert len(lines) == 1, "the worker logged no exit line"
+        episodes, sent, messages = (int(g) for g in lines[0].groups())
+        # the worker is gone; the learner stops once it has taken in as many results as were sent
+        # (on a busy machine its last messages can take a while to be drained)
+        (running,) = created
+        wait_for(lambda: _received(running) >= sent, timeout=WAIT_S)
     finally:
         learner.stop_event.set()
-        assert learner.join(timeout=60) == 0
-    lines = [m for r in caplog.records if (m := EXIT_LINE.search(r.getMessage()))]
-    assert len(lines) == 1, "the worker logged no exit line"
-    episodes, sent, messages = (int(g) for g in lines[0].groups())
+        assert learner.join(timeout=WAIT_S) == 0
     assert sent == episodes > 100
-    assert messages < sent / 3, (messages, sent)  # several episodes per message
+    # several episodes per message: sends wait for a tenth of the learner's time per update
+    # (RESULTS_PER_UPDATE), which holds about batch_size / 10 = 2 results whatever the machine's
+    # speed (more when the 25 ms cap binds: an idle machine gets 3 or more); at least 4 per 3
+    # messages allows for the smoothing of that time
+    assert batch_size / RESULTS_PER_UPDATE == 2
+    assert messages < 0.75 * sent, (messages, sent)
     summary = read_summary(tmp_path / "run")
     received = sum(summary["results_by_worker"].values()) + sum(
         summary["rejected_by_reason"].values()
