@@ -14,6 +14,7 @@ COPY pyproject.toml README.md ./
 COPY protocol/ protocol/
 COPY learner/ learner/
 COPY worker/ worker/
+COPY lab/ lab/
 RUN pip wheel --no-cache-dir --no-deps --wheel-dir /wheels .
 
 FROM ${PYTHON_IMAGE}

@@ -41,7 +41,7 @@ class LearnerOptions:
     """Seed of θ's initialisation and of the learner's random state."""
     total_timesteps: int = 50_000_000
     """Env steps of training results (used or discarded) after which the run ends; eval excluded."""
-    batch_size: int | str = 40
+    batch_size: int | str = "auto"
     """Results per update N (es: N evaluations, N/2 pairs), or auto: N follows the envs in flight"""
     batch_per_env: float = 1.25
     """With --batch-size auto: N = max(--batch-min, this × the envs in flight workers report)."""
@@ -49,7 +49,7 @@ class LearnerOptions:
     """With --batch-size auto: the smallest N (also N until workers have reported)."""
     sigma: float = 0.02
     """Perturbation scale σ: workers evaluate θ + σε."""
-    reference: str = "paper"
+    reference: str = "auto"
     """dfd's baseline for R̃_i: paper (R̃_ref), cohort (same-θ_{u_i} mean) or auto (see docs)."""
     lr: float = 0.01
     """Learning rate of the optimizer."""

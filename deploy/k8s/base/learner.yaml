@@ -20,7 +20,7 @@ data:
   DFD_METHOD: dfd
   DFD_SEED: "124"
   DFD_TOTAL_TIMESTEPS: "50000000"
-  DFD_BATCH_SIZE: "40"
+  DFD_BATCH_SIZE: "auto"
 ---
 apiVersion: v1
 kind: Service
