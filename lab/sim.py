@@ -228,7 +228,7 @@ class _Worker:
     last_update_t: float = 0.0
     last_send: float = 0.0
     last_obs: float = 0.0
-    last_status: float = 0.0
+    last_status: float = -math.inf  # the first status goes out at once, as the service's
     pending: list[Result] = field(default_factory=list)
 
 

@@ -164,7 +164,10 @@ def _work(
     noise_digest = ""
     theta_inc: int | None = None
     theta_update = -1
-    last_obs = last_status = last_send = last_update_t = time.monotonic()
+    last_obs = last_send = last_update_t = time.monotonic()
+    # the first status goes out with the first results: a learner sizing N by the envs in flight
+    # (--batch-size auto) must not run a large cluster's first seconds at the smallest N
+    last_status = -math.inf
     update_s = RESULTS_EVERY_S * RESULTS_PER_UPDATE  # until the learner's pace is known
     busy_mark = (0.0, time.monotonic())
     pending: list[Result] = []  # results not sent yet: at most RESULTS_EVERY_S old

@@ -224,13 +224,12 @@ def test_simulate_command_writes_a_run(tmp_path: Path) -> None:
 
 
 def test_auto_batch_size_follows_the_simulated_envs_in_flight(tmp_path: Path) -> None:
-    # statuses go out every 2 virtual s: a budget that lasts longer than that
     lo = _opts(
         tmp_path, "auto", total_timesteps=30_000, batch_size="auto", batch_per_env=1.0, batch_min=4
     )
     opts = SimOptions(learner=lo, workers=3, envs_per_worker=4)
     VirtualCluster(opts, _cost(speed_spread=0.0)).run(tmp_path / "auto")
     sizes = [r["batch_size"] for r in _rows(tmp_path / "auto") if "batch_size" in r]
-    assert sizes[0] == 4  # before any status: --batch-min
-    assert sizes[-1] == 12  # 3 workers × 4 envs × 1.0
-    assert sorted(set(sizes)) == [4, 12]
+    # workers report their envs with their first results, as the service does: every batch,
+    # the first included, is sized for 3 workers × 4 envs × 1.0 (not --batch-min's 4)
+    assert len(sizes) > 5 and set(sizes) == {12}
