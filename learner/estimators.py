@@ -47,9 +47,17 @@ if TYPE_CHECKING:
     from dfd.learner.batcher import ThetaWindow
 
 METHODS = ("dfd", "fd", "es")
-REFERENCES = ("paper", "cohort")
+REFERENCES = ("paper", "cohort", "adaptive")
 """What R̃_i is compared with: "paper" — R̃_ref, the estimate of R(θ_u) (below); "cohort" — the
-mean standardized reward of the batch's results evaluated on the same θ_{u_i}."""
+mean standardized reward of the batch's results evaluated on the same θ_{u_i}; "adaptive" —
+cohort when more than COHORT_ABOVE_DELAYED of the used results are delayed and their episodes
+are not all of one length, else paper."""
+COHORT_ABOVE_DELAYED = 0.5
+"""Results of older θ come back late because their episodes were long, so they score higher than
+the current results for a reason unrelated to their ε, and the paper's R̃_ref turns that into a
+pull back toward the older θ. Measured on Hopper-v5 (docs/scaling.md, 3 seeds each): with 25 % of
+the batch delayed the paper's reference learned best (cohort lost the between-θ contrast, which is
+then mostly signal); with 80 % delayed the cohort reference did."""
 
 # R(θ_u) is taken from the perturbations of θ_u when they are at least this share of the batch
 # (paper appendix, eq. average_calculation); a Fraction so that e.g. 3 of 15 compares exactly.
@@ -107,6 +115,8 @@ class Estimate:
     """‖λ_i‖²."""
     lambda_dot_nu_n: np.ndarray
     """⟨λ_i, ν_i⟩ with ν_i = θ_u − θ_{u_i} (0 for perturbations of θ_u)."""
+    reference: str = "paper"
+    """The reference this batch used (adaptive resolved to paper or cohort; "ranks" for es)."""
 
     @property
     def grad_norm(self) -> float:
@@ -250,6 +260,13 @@ def estimate(
         centered_n = np.zeros(n)
     else:
         standardized_n = (reward_n - reward_mean) / reward_std
+        if reference == "adaptive":
+            # episodes of one length (an env without early ends) come back in start order: no
+            # selection by length, so nothing for the cohort reference to remove
+            lengths = length_n[keep]
+            selected = bool(np.any(lengths != lengths[0]))
+            many_delayed = n - n_current > COHORT_ABOVE_DELAYED * n
+            reference = "cohort" if selected and many_delayed else "paper"
         if reference == "cohort":
             # each θ_{u_i}'s results centred on their own mean: no contrast between cohorts
             groups, inverse, sizes = np.unique(update_n, return_inverse=True, return_counts=True)
@@ -318,6 +335,7 @@ def estimate(
         weights_n=weights_n,
         lambda_sq_n=lambda_sq_n,
         lambda_dot_nu_n=lambda_dot_nu_n,
+        reference="ranks" if method == "es" else reference,
     )
 
 

@@ -50,7 +50,7 @@ class LearnerOptions:
     sigma: float = 0.02
     """Perturbation scale σ: workers evaluate θ + σε."""
     reference: str = "auto"
-    """dfd's baseline for R̃_i: paper (R̃_ref), cohort (same-θ_{u_i} mean) or auto (see docs)."""
+    """dfd's baseline for R̃_i: paper (R̃_ref), cohort (same-θ_{u_i} mean), adaptive or auto."""
     lr: float = 0.01
     """Learning rate of the optimizer."""
     optimizer: str = "adam"
@@ -123,10 +123,10 @@ class LearnerOptions:
 
     @property
     def resolved_reference(self) -> str:
-        """The estimator's reference: auto is cohort with --batch-size auto, else the paper's."""
+        """The estimator's reference: auto is adaptive with --batch-size auto, else the paper's."""
         if self.reference != "auto":
             return self.reference
-        return "cohort" if self.batch_auto else "paper"
+        return "adaptive" if self.batch_auto else "paper"
 
     @property
     def initial_batch_size(self) -> int:

@@ -58,13 +58,17 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-DEFAULT_ENVS_PER_PROC = 16
+DEFAULT_ENVS_PER_PROC = 4
 """Environments per worker process (the CLI's ``--envs-per-proc``) for envs whose episodes can end
-early. Chosen by measurement with ``bench/worker_throughput.py`` (docs/performance.md): from 1 to
-16 envs the per-step numpy work is amortised; past 16 Hopper-v5 and Walker2d-v5 gain at most 1-2 %,
-while every env in flight adds to the staleness of long episodes among short ones (an episode c
-times the mean length comes back about c·E/N updates late, learner/batcher.py), which the
-default staleness window was set for at 2 processes × 16 envs."""
+early. Every env in flight adds to the share of each batch evaluated on an older θ: E envs in flight
+and N results per update make about E/N updates per episode. Those late results are the long
+episodes, which score higher for a reason unrelated to their perturbation (docs/scaling.md), and
+on Hopper-v5 learning per env step was measured best with E/N ≈ 0.2 (2 processes × 4 envs, N = 40:
+median eval over 3 seeds 1610 at 3M timesteps, every seed past 1500) against E/N ≈ 0.8 (2 × 16:
+1026, two seeds of three on the 1000 plateau). Throughput costs 12 % against 16 envs
+(bench/worker_throughput.py, docs/performance.md: 0.797 against 0.905 of raw mj_step on
+Hopper-v5), much less than what each env step gains. More envs per process pay off once the
+learner's N grows with them (--batch-size auto)."""
 
 DEFAULT_ENVS_PER_PROC_FIXED_LENGTH = 32
 """The default for envs whose episodes always run to the time limit (HalfCheetah-v5): every

@@ -471,3 +471,40 @@ def test_cohort_reference_ignores_a_reward_offset_per_cohort(noise: NoiseTable) 
     assert cosine(p_moved.grad, back) > cosine(p_plain.grad, back) + 0.2
     with pytest.raises(ValueError, match="reference"):
         grad(base, "nope")
+
+
+def test_adaptive_reference_is_cohort_only_with_many_delayed_results_of_mixed_lengths(
+    noise: NoiseTable,
+) -> None:
+    d = 19
+    rng = np.random.default_rng(13)
+    thetas = theta_history(rng, d, updates=3, step=0.2)
+    u = len(thetas) - 1
+
+    def grad(staleness, reference, length=None):
+        results = perturbed_results(
+            np.random.default_rng(3), noise, thetas, staleness, lambda a: float(a.sum())
+        )
+        if length is not None:
+            results = [Result(r.reward, r.seed, length, r.update) for r in results]
+        return estimate(
+            "dfd",
+            results,
+            theta_u=thetas[u],
+            update=u,
+            window=window_of(thetas),
+            noise=noise,
+            sigma=SIGMA,
+            reference=reference,
+        )
+
+    mostly_delayed = [0] * 8 + [1] * 16 + [2] * 16  # 80 % delayed
+    few_delayed = [0] * 30 + [1] * 10  # 25 % delayed
+    for staleness, length, want in (
+        (mostly_delayed, None, "cohort"),
+        (few_delayed, None, "paper"),
+        (mostly_delayed, 1000, "paper"),  # one episode length: no selection by length
+    ):
+        got = grad(staleness, "adaptive", length)
+        assert got.reference == want
+        np.testing.assert_array_equal(got.grad, grad(staleness, want, length).grad)
