@@ -8,6 +8,15 @@ oldest beyond `max_pending` become OVERFLOW_DROPPED). Counters record every fate
 drop. Timesteps of every result except evaluations and rejected futures count in the budget: they
 were spent on the environment whether or not the gradient used them (the paper's FD accounting).
 
+When results arrive faster than updates use them (the learner has fallen behind), the rule is:
+at most `max_pending` results wait (DEFAULT_PENDING_FACTOR batches by default); a result that
+would make more drops the *oldest* pending one, counted as OVERFLOW_DROPPED (its timesteps still
+count in the budget). Batches are still taken in arrival order from what is kept, so updates go
+on at the estimator's pace whatever the arrival rate, and memory stays
+max_pending × 32 bytes. Pending results are held as numpy columns (`ResultColumns`), so that
+`add_columns` takes a whole message at the cost of a few array operations, and a move to a newer
+update scans the pending updates once (an array minimum) before dropping anything.
+
 Default window, DEFAULT_MAX_STALENESS = 50. A result arrives about one episode after its θ was
 broadcast, and in one mean episode duration a cluster running E episodes at once completes about
 E/N updates, so an episode c times the mean length comes back stale by about c·E/N updates, plus
@@ -30,7 +39,7 @@ from enum import Enum
 import numpy as np
 
 from dfd.learner.estimators import METHODS
-from dfd.protocol.records import Result
+from dfd.protocol.records import Result, ResultColumns
 
 DEFAULT_MAX_STALENESS = 50
 DEFAULT_PENDING_FACTOR = 64
@@ -156,6 +165,20 @@ class Verdict(Enum):
     """The oldest pending result, dropped because the learner fell behind."""
 
 
+VERDICTS = tuple(Verdict)
+"""Verdicts in code order: `Batcher.add_columns` returns indices into this tuple."""
+_ACCEPTED, _EVALUATION, _STALE, _FUTURE, _DISCARDED, _OVERFLOW = (
+    VERDICTS.index(v)
+    for v in (
+        Verdict.ACCEPTED,
+        Verdict.EVALUATION,
+        Verdict.STALE_DROPPED,
+        Verdict.FUTURE_REJECTED,
+        Verdict.DISCARDED,
+        Verdict.OVERFLOW_DROPPED,
+    )
+)
+
 BUDGET_VERDICTS = frozenset(
     {Verdict.ACCEPTED, Verdict.STALE_DROPPED, Verdict.DISCARDED, Verdict.OVERFLOW_DROPPED}
 )
@@ -235,6 +258,94 @@ class EvalTracker:
         return out
 
 
+class _PendingColumns:
+    """A FIFO of training results (no evaluations) as numpy columns with room to append."""
+
+    def __init__(self, capacity: int) -> None:
+        self._alloc(max(16, capacity))
+        self._head = self._tail = 0
+
+    def _alloc(self, capacity: int) -> None:
+        self._reward = np.empty(capacity, np.float64)
+        self._seed = np.empty(capacity, np.int64)
+        self._length = np.empty(capacity, np.int64)
+        self._update = np.empty(capacity, np.int64)
+
+    def __len__(self) -> int:
+        return self._tail - self._head
+
+    def view(self, stop: int | None = None) -> ResultColumns:
+        """The first `stop` (default all) pending results; arrays alias the store."""
+        h = self._head
+        t = self._tail if stop is None else h + stop
+        return ResultColumns(
+            self._reward[h:t],
+            self._seed[h:t],
+            np.zeros(t - h, np.bool_),
+            self._length[h:t],
+            self._update[h:t],
+        )
+
+    def updates(self) -> np.ndarray:
+        return self._update[self._head : self._tail]
+
+    def lengths(self, stop: int) -> np.ndarray:
+        return self._length[self._head : self._head + stop]
+
+    def push(self, cols: ResultColumns) -> None:
+        k = len(cols)
+        if self._tail + k > self._reward.shape[0]:
+            n = len(self)
+            old = self.view()
+            if n + k > self._reward.shape[0] // 2:
+                self._alloc(2 * (n + k))
+            for dst, src in zip(
+                (self._reward, self._seed, self._length, self._update),
+                (old.reward_n, old.seed_n, old.length_n, old.update_n),
+                strict=True,
+            ):
+                dst[:n] = src  # forward copy: safe when dst and src share a buffer
+            self._head, self._tail = 0, n
+        t = self._tail
+        self._reward[t : t + k] = cols.reward_n
+        self._seed[t : t + k] = cols.seed_n
+        self._length[t : t + k] = cols.length_n
+        self._update[t : t + k] = cols.update_n
+        self._tail = t + k
+
+    def pop(self, k: int) -> ResultColumns:
+        """The oldest `k` as a private copy, removed."""
+        out = self.view(k).select(np.arange(k))
+        self._head += k
+        return out
+
+    def drop(self, k: int) -> None:
+        self._head += k
+
+    def keep(self, mask: np.ndarray) -> None:
+        """Keep only the pending results where `mask` is True, in order."""
+        kept = self.view().select(mask)
+        n = len(kept)
+        h = self._head
+        self._reward[h : h + n] = kept.reward_n
+        self._seed[h : h + n] = kept.seed_n
+        self._length[h : h + n] = kept.length_n
+        self._update[h : h + n] = kept.update_n
+        self._tail = h + n
+
+    def clear(self) -> None:
+        self._head = self._tail = 0
+
+
+def _exact_sum(x_n: np.ndarray) -> int:
+    """Σ x as a Python int, without int64 overflow for any valid lengths."""
+    if x_n.size == 0:
+        return 0
+    if int(x_n.max()) <= np.iinfo(np.int64).max // x_n.size:
+        return int(x_n.sum())
+    return sum(x_n.tolist())
+
+
 class Batcher:
     """Collects results into batches of exactly `batch_size` for the estimator of `method`.
 
@@ -263,7 +374,7 @@ class Batcher:
         self.max_staleness = max_staleness
         self.method = method
         self.max_pending = max_pending
-        self._pending: deque[Result] = deque()
+        self._pending = _PendingColumns(2 * max_pending)
         self._current = 0
         self._counts = dict.fromkeys(Verdict, 0)
         self._timesteps = dict.fromkeys(Verdict, 0)
@@ -275,19 +386,41 @@ class Batcher:
     # -- arrivals ---------------------------------------------------------------------------
 
     def add(self, result: Result, current_update: int) -> Verdict:
+        return VERDICTS[
+            int(self.add_columns(ResultColumns.from_results([result]), current_update)[0])
+        ]
+
+    def add_columns(self, results: ResultColumns, current_update: int) -> np.ndarray:
+        """`add` for each result in order; returns their verdicts as int8 indices into VERDICTS.
+
+        Exactly what adding them one by one gives: the same verdicts, counters and pending
+        results (overflow drops the oldest either way).
+        """
         self._advance(current_update)
-        if result.update > current_update:
-            verdict = Verdict.FUTURE_REJECTED
-        elif result.seed is None:
-            verdict = Verdict.EVALUATION
-        else:
-            verdict = self._fate(result)
-            if verdict is Verdict.ACCEPTED:
-                self._pending.append(result)
-        self._count(verdict, result)
-        while len(self._pending) > self.max_pending:
-            self._move(self._pending.popleft(), Verdict.OVERFLOW_DROPPED)
-        return verdict
+        update_n = results.update_n
+        code = np.full(len(results), _ACCEPTED, np.int8)
+        staleness = current_update - update_n
+        code[staleness > self.max_staleness] = _STALE
+        if self.method != "dfd":
+            code[(staleness > 0) & (staleness <= self.max_staleness)] = _DISCARDED
+        code[results.eval_n] = _EVALUATION
+        code[staleness < 0] = _FUTURE
+        counts = np.bincount(code, minlength=len(VERDICTS))
+        accepted = code == _ACCEPTED
+        for c in np.flatnonzero(counts):
+            v = VERDICTS[c]
+            self._counts[v] += int(counts[c])
+            mask = accepted if c == _ACCEPTED else code == c
+            self._timesteps[v] += _exact_sum(results.length_n[mask])
+        if counts[_ACCEPTED]:
+            self._pending.push(
+                results if counts[_ACCEPTED] == len(results) else results.select(accepted)
+            )
+        excess = len(self._pending) - self.max_pending
+        if excess > 0:
+            self._move(_exact_sum(self._pending.lengths(excess)), excess, Verdict.OVERFLOW_DROPPED)
+            self._pending.drop(excess)
+        return code
 
     def ready(self, current_update: int | None = None) -> bool:
         """Whether `take(current_update)` would return a batch (default: the last update seen).
@@ -299,14 +432,17 @@ class Batcher:
             self._advance(current_update)
         return len(self._pending) >= self.batch_size
 
-    def take(self, current_update: int) -> list[Result]:
-        """Exactly `batch_size` results in arrival order; the rest stay for the next update."""
+    def take(self, current_update: int) -> ResultColumns:
+        """Exactly `batch_size` results in arrival order; the rest stay for the next update.
+
+        A sequence of `Result` (held as columns, which the estimators read directly).
+        """
         self._advance(current_update)
         if len(self._pending) < self.batch_size:
             raise RuntimeError(
                 f"batch not ready: {len(self._pending)} of {self.batch_size} results pending"
             )
-        batch = [self._pending.popleft() for _ in range(self.batch_size)]
+        batch = self._pending.pop(self.batch_size)
         self.batches += 1
         self.taken += len(batch)
         return batch
@@ -366,7 +502,11 @@ class Batcher:
 
     def pending_results(self) -> list[Result]:
         """The pending results in arrival order."""
-        return list(self._pending)
+        return list(self._pending.view())
+
+    def pending_columns(self) -> ResultColumns:
+        """`pending_results` as columns (a private copy)."""
+        return self._pending.view().select(np.arange(len(self._pending)))
 
     def restore(
         self,
@@ -380,10 +520,10 @@ class Batcher:
         `budget_timesteps`. Pending results whose θ has left the window are dropped at the
         next `add`/`take`, like any other.
         """
-        pending = list(pending)
-        for r in pending:
-            if r.seed is None:
-                raise ValueError("pending results cannot be evaluation records")
+        if not isinstance(pending, ResultColumns):
+            pending = ResultColumns.from_results(list(pending))
+        if pending.eval_n.any():
+            raise ValueError("pending results cannot be evaluation records")
         if len(pending) > self.max_pending:
             raise ValueError(
                 f"{len(pending)} pending results exceed max_pending {self.max_pending}"
@@ -395,17 +535,10 @@ class Batcher:
                 f"checkpoint budget of {timesteps} timesteps disagrees with its counters "
                 f"({self.budget_timesteps})"
             )
-        self._pending = deque(pending)
+        self._pending.clear()
+        self._pending.push(pending)
 
     # -- internals --------------------------------------------------------------------------
-
-    def _fate(self, result: Result) -> Verdict:
-        staleness = self._current - result.update
-        if staleness > self.max_staleness:
-            return Verdict.STALE_DROPPED
-        if staleness > 0 and self.method != "dfd":
-            return Verdict.DISCARDED
-        return Verdict.ACCEPTED
 
     def _advance(self, current_update: int) -> None:
         if current_update < self._current:
@@ -413,20 +546,30 @@ class Batcher:
         if current_update == self._current:
             return
         self._current = current_update
-        kept: deque[Result] = deque()
-        for r in self._pending:
-            fate = self._fate(r)
-            if fate is Verdict.ACCEPTED:
-                kept.append(r)
-            else:
-                self._move(r, fate)
-        self._pending = kept
+        if not len(self._pending):
+            return
+        # Pending results are never of a future update, so only the oldest one decides
+        # whether any leaves: the window (dfd) or any delay at all (fd/es).
+        update_n = self._pending.updates()
+        limit = self.max_staleness if self.method == "dfd" else 0
+        if current_update - int(update_n.min()) <= limit:
+            return
+        staleness = current_update - update_n
+        stale = staleness > self.max_staleness
+        leaving = stale if self.method == "dfd" else staleness > 0
+        lengths = self._pending.view().length_n
+        n_stale = int(stale.sum())
+        if n_stale:
+            self._move(_exact_sum(lengths[stale]), n_stale, Verdict.STALE_DROPPED)
+        n_discarded = int(leaving.sum()) - n_stale
+        if n_discarded:
+            discarded = leaving & ~stale
+            self._move(_exact_sum(lengths[discarded]), n_discarded, Verdict.DISCARDED)
+        self._pending.keep(~leaving)
 
-    def _count(self, verdict: Verdict, result: Result) -> None:
-        self._counts[verdict] += 1
-        self._timesteps[verdict] += result.length
-
-    def _move(self, result: Result, verdict: Verdict) -> None:
-        self._counts[Verdict.ACCEPTED] -= 1
-        self._timesteps[Verdict.ACCEPTED] -= result.length
-        self._count(verdict, result)
+    def _move(self, timesteps: int, n: int, verdict: Verdict) -> None:
+        """`n` accepted results of `timesteps` in total get `verdict` instead."""
+        self._counts[Verdict.ACCEPTED] -= n
+        self._timesteps[Verdict.ACCEPTED] -= timesteps
+        self._counts[verdict] += n
+        self._timesteps[verdict] += timesteps

@@ -331,7 +331,7 @@ class Learner:
             obs_m2=np.asarray(self.obs_stat.m2, np.float64),
             rng_state=json.dumps(self.rng.bit_generator.state),
             counters=self._counters(),
-            pending=list(self.batcher.pending_results()),
+            pending=self.batcher.pending_columns(),
             config=json.dumps(
                 {
                     "eval_history": self.eval_history[-2000:],

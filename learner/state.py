@@ -20,13 +20,14 @@ import os
 import tempfile
 import zipfile
 import zlib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from dfd.protocol.records import Result
+from dfd.protocol.records import Result, ResultColumns
 
 FORMAT = "dfd-learner-state"
 VERSION = 1
@@ -92,7 +93,8 @@ class LearnerState:
     rng_state: str
     """JSON text of np.random.Generator.bit_generator.state (see `restore_rng`)."""
     counters: dict[str, int] = field(default_factory=dict)
-    pending: list[Result] = field(default_factory=list)
+    pending: Sequence[Result] = field(default_factory=list)
+    """Pending results in arrival order (a list, or `ResultColumns` from the batcher)."""
     config: str = "{}"
     """JSON text: the run configuration and whatever else the service keeps."""
     wall_s: float = 0.0
@@ -188,7 +190,7 @@ def _to_arrays(state: LearnerState) -> dict[str, np.ndarray]:
         meta_text = json.dumps(meta, sort_keys=True, allow_nan=False)
     except (TypeError, ValueError) as e:
         raise StateError(f"state is not JSON-serializable: {e}") from None
-    p = state.pending
+    p = ResultColumns.from_results(state.pending)
     arrays.update(
         meta=np.array(meta_text),
         theta=state.theta,
@@ -196,11 +198,11 @@ def _to_arrays(state: LearnerState) -> dict[str, np.ndarray]:
         window_thetas=state.window_thetas,
         obs_mean=state.obs_mean,
         obs_m2=state.obs_m2,
-        pending_reward=np.array([r.reward for r in p], dtype=np.float64),
-        pending_seed=np.array([0 if r.seed is None else r.seed for r in p], dtype=np.int64),
-        pending_seed_none=np.array([r.seed is None for r in p], dtype=np.bool_),
-        pending_length=np.array([r.length for r in p], dtype=np.int64),
-        pending_update=np.array([r.update for r in p], dtype=np.int64),
+        pending_reward=p.reward_n,
+        pending_seed=p.seed_n,
+        pending_seed_none=p.eval_n,
+        pending_length=p.length_n,
+        pending_update=p.update_n,
     )
     return arrays
 
@@ -353,7 +355,8 @@ def _check_state(s: LearnerState) -> None:
     except ValueError as e:
         raise StateError(f"config is not valid JSON: {e}") from None
     need(is_real(s.wall_s) and math.isfinite(s.wall_s), "wall_s must be a finite number")
-    for r in s.pending:
+    # ResultColumns hold int64 arrays of valid records by construction.
+    for r in () if isinstance(s.pending, ResultColumns) else s.pending:
         need(isinstance(r, Result), "pending entries must be Result records")
         need(r.seed is None or -_INT64_MAX - 1 <= r.seed <= _INT64_MAX, "seed exceeds int64")
         need(-_INT64_MAX - 1 <= r.length <= _INT64_MAX, "length exceeds int64")

@@ -22,17 +22,23 @@ several episodes at once.
 Decoding is strict and raises only :class:`ProtocolError`: the reward must be a finite number (an
 int is accepted, a bool is not), the seed an int64 or nil, the length an int >= 1, the update an
 int >= 0, with no trailing bytes and within the size limits below.
+
+:class:`ResultColumns` holds many records as four numpy arrays, for a receiver that validates and
+batches thousands of records per second: :func:`decode_result_columns` accepts exactly what
+:func:`decode_results` accepts (same records, same :class:`ProtocolError` otherwise) without a
+Python object per record, and a ``ResultColumns`` is also a read-only sequence of ``Result``.
 """
 
 from __future__ import annotations
 
 import math
 import struct
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, overload
 
 import msgpack
+import numpy as np
 
 from dfd.protocol.errors import (
     INT64_MAX,
@@ -49,7 +55,9 @@ __all__ = [
     "MAX_BATCH_RECORDS",
     "MAX_RECORD_BYTES",
     "Result",
+    "ResultColumns",
     "decode_result",
+    "decode_result_columns",
     "decode_results",
     "encode_result",
     "encode_results",
@@ -202,3 +210,146 @@ def decode_results(data: bytes) -> list[Result]:
             f"result record: {len(buf)} bytes is over the limit of {MAX_RECORD_BYTES} bytes"
         )
     return [_record_from_obj(obj, "result record")]
+
+
+class ResultColumns(Sequence[Result]):
+    """Records as columns: ``reward_n`` float64, ``seed_n`` int64 (0 where ``eval_n``),
+    ``eval_n`` bool (seed None), ``length_n`` and ``update_n`` int64, all of one length.
+
+    A sequence of :class:`Result` (built on access; equal to any sequence of the same records).
+    The arrays are trusted to hold valid records: build one with :meth:`from_results`,
+    :func:`decode_result_columns` or by slicing another.
+    """
+
+    __slots__ = ("eval_n", "length_n", "reward_n", "seed_n", "update_n")
+
+    def __init__(
+        self,
+        reward_n: np.ndarray,
+        seed_n: np.ndarray,
+        eval_n: np.ndarray,
+        length_n: np.ndarray,
+        update_n: np.ndarray,
+    ) -> None:
+        self.reward_n = reward_n
+        self.seed_n = seed_n
+        self.eval_n = eval_n
+        self.length_n = length_n
+        self.update_n = update_n
+
+    @classmethod
+    def from_results(cls, results: Sequence[Result]) -> ResultColumns:
+        if isinstance(results, ResultColumns):
+            return results
+        n = len(results)
+        return cls(
+            np.fromiter((r.reward for r in results), np.float64, n),
+            np.fromiter((0 if r.seed is None else r.seed for r in results), np.int64, n),
+            np.fromiter((r.seed is None for r in results), np.bool_, n),
+            np.fromiter((r.length for r in results), np.int64, n),
+            np.fromiter((r.update for r in results), np.int64, n),
+        )
+
+    @classmethod
+    def empty(cls) -> ResultColumns:
+        f, i = np.zeros(0, np.float64), np.zeros(0, np.int64)
+        return cls(f, i, np.zeros(0, np.bool_), i.copy(), i.copy())
+
+    def select(self, index: Any) -> ResultColumns:
+        """The records at ``index`` (a slice, a bool mask or an index array), as columns."""
+        return ResultColumns(
+            self.reward_n[index],
+            self.seed_n[index],
+            self.eval_n[index],
+            self.length_n[index],
+            self.update_n[index],
+        )
+
+    def __len__(self) -> int:
+        return self.reward_n.shape[0]
+
+    @overload
+    def __getitem__(self, i: int) -> Result: ...
+    @overload
+    def __getitem__(self, i: slice) -> list[Result]: ...
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return list(self.select(i))
+        i = range(len(self))[i]  # IndexError, negative indices
+        seed = None if self.eval_n[i] else int(self.seed_n[i])
+        return Result(float(self.reward_n[i]), seed, int(self.length_n[i]), int(self.update_n[i]))
+
+    def __iter__(self) -> Iterator[Result]:
+        for reward, seed, is_eval, length, update in zip(
+            self.reward_n.tolist(),
+            self.seed_n.tolist(),
+            self.eval_n.tolist(),
+            self.length_n.tolist(),
+            self.update_n.tolist(),
+            strict=True,
+        ):
+            yield Result(reward, None if is_eval else seed, length, update)
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Sequence) or isinstance(other, (str, bytes)):
+            return NotImplemented
+        return len(self) == len(other) and list(self) == list(other)
+
+    __hash__ = None  # type: ignore[assignment]
+
+    def __repr__(self) -> str:
+        return f"ResultColumns({list(self)!r})"
+
+
+_INT_ONLY = {int}
+_FLOAT_ONLY = {float}
+_SEED_TYPES = {int, type(None)}
+
+
+def _fast_columns(
+    rewards: tuple, seeds: tuple, lengths: tuple, updates: tuple
+) -> ResultColumns | None:
+    """The columns of records whose fields have the common types and ranges, else None."""
+    if not (
+        set(map(type, rewards)) == _FLOAT_ONLY
+        and set(map(type, lengths)) == _INT_ONLY
+        and set(map(type, updates)) == _INT_ONLY
+        and set(map(type, seeds)) <= _SEED_TYPES
+    ):
+        return None
+    n = len(rewards)
+    try:
+        reward_n = np.fromiter(rewards, np.float64, n)
+        length_n = np.fromiter(lengths, np.int64, n)
+        update_n = np.fromiter(updates, np.int64, n)
+        if None in seeds:
+            eval_n = np.fromiter((s is None for s in seeds), np.bool_, n)
+            seed_n = np.fromiter((0 if s is None else s for s in seeds), np.int64, n)
+        else:
+            eval_n = np.zeros(n, np.bool_)
+            seed_n = np.fromiter(seeds, np.int64, n)
+    except OverflowError:  # an int outside int64
+        return None
+    if not (np.isfinite(reward_n).all() and length_n.min() >= 1 and update_n.min() >= 0):
+        return None
+    return ResultColumns(reward_n, seed_n, eval_n, length_n, update_n)
+
+
+def decode_result_columns(data: bytes) -> ResultColumns:
+    """Like :func:`decode_results` (same records accepted, same errors), as columns.
+
+    Batches of float rewards and int fields in int64 range take a vectorised path; anything
+    else (int rewards, a bare record, an invalid field) is decided by :func:`decode_results`.
+    """
+    buf = require_bytes(data, "result batch", MAX_BATCH_BYTES)
+    obj = unpack_strict(buf, "result batch", max_array_len=MAX_BATCH_RECORDS)
+    if type(obj) is list and obj and set(map(type, obj)) == {list}:
+        try:
+            fields = list(zip(*obj, strict=True))
+        except ValueError:  # records of different arities
+            fields = []
+        if len(fields) == 4:
+            cols = _fast_columns(*fields)
+            if cols is not None:
+                return cols
+    return ResultColumns.from_results(decode_results(buf))

@@ -1,0 +1,369 @@
+"""Learner throughput under load: the real learner on one core, synthetic workers on another.
+
+`dfd-learner serve` runs pinned to one CPU (`taskset`); a client process pinned to another CPU
+plays the workers over real Zenoh (TCP on 127.0.0.1, client mode, like `dfd-worker`). It fetches
+the run config, follows the θ the learner publishes, and sends valid records at a controlled
+rate: the learner's incarnation in the key, seeds at valid offsets of the noise table with random
+signs, the update of the newest θ received, length 1 (within every env's limit), random rewards,
+`--per-message` records per message spread over `--publishers` worker keys.
+
+Reported per offered rate:
+
+* records/s offered, and records lost (anything the learner dropped or rejected, by reason, from
+  its summary.json and checkpoint counters); a point "keeps up" when nothing was lost;
+* updates/s and records/s used (updates × N), over the measurement window;
+* latency from the N-th result of each batch to θ_{u+1}: results are sent in one FIFO stream, so
+  with nothing lost the batch of update u → u+1 is records [uN, (u+1)N) in send order; latency =
+  arrival of θ_{u+1} at the client − send time of record (u+1)N − 1 (p50/p99; both clocks are the
+  host's CLOCK_MONOTONIC). Not reported for points that lost records;
+* the learner's CPU use (utime + stime / wall) over the window.
+
+`--baseline REF` runs the learner of another git revision (its learner/ and protocol/ extracted
+to a temporary directory and put first on PYTHONPATH) point by point next to this checkout's, so
+the ratio comes from one run on the same noisy machine.
+
+    python bench/learner_load.py --baseline main
+    python bench/learner_load.py --configs ant400 --rates 20000,50000,100000 --seconds 8
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+@dataclass(frozen=True)
+class Config:
+    name: str
+    env: str
+    hidden: str
+    batch_size: int
+    d: int
+    obs_dim: int
+
+
+CONFIGS = {
+    # Hopper-v5 with the paper's 64-64 gaussian-mlp: d = 5,318.
+    "hopper40": Config("hopper40", "Hopper-v5", "64,64", 40, 5318, 11),
+    # Ant-v5 (105 observations with contact forces, 8 actions), 64-64: d = 11,984, N = 400 as in
+    # the paper's Ant runs.
+    "ant400": Config("ant400", "Ant-v5", "64,64", 400, 11984, 105),
+}
+DEFAULT_RATES = {"hopper40": "5000,20000,50000,100000", "ant400": "20000,50000,100000"}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def cpu_seconds(pid: int) -> float:
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+# ---------------------------------------------------------------------------------- the client
+
+
+def run_client(a: argparse.Namespace) -> None:
+    """The synthetic workers: prints one JSON object with the send and θ-arrival logs."""
+    import msgpack
+    import zenoh
+
+    from dfd.protocol.keys import Keys
+    from dfd.protocol.runconfig import decode_run_config
+    from dfd.protocol.zenoh_config import build_config
+
+    conf = build_config(
+        mode="client",
+        listen=(),
+        connect=(f"tcp/127.0.0.1:{a.port}",),
+        config_file=None,
+        multicast=False,
+    )
+    keys = Keys(a.run_id)
+    session = zenoh.open(conf)
+    try:
+        cfg = None
+        deadline = time.monotonic() + 60
+        while cfg is None and time.monotonic() < deadline:
+            for reply in session.get(keys.config, timeout=1.0):
+                if reply.ok is not None:
+                    cfg = decode_run_config(reply.ok.payload.to_bytes())
+            if cfg is None:
+                time.sleep(0.2)
+        if cfg is None:
+            raise SystemExit("no run config from the learner")
+        theta_log: list[tuple[int, float]] = []
+        newest = [-1]
+
+        def on_theta(sample: zenoh.Sample) -> None:
+            t = time.monotonic()
+            obj = msgpack.unpackb(sample.payload.to_bytes())
+            if obj[1] == cfg.incarnation and obj[2] > newest[0]:
+                newest[0] = obj[2]
+                theta_log.append((obj[2], t))
+
+        sub = session.declare_subscriber(keys.theta, on_theta)
+        for reply in session.get(keys.latest_theta, timeout=5.0):
+            if reply.ok is not None:
+                on_theta(reply.ok)
+        while newest[0] < 0:
+            time.sleep(0.01)
+        pubs = [
+            session.declare_publisher(
+                keys.results_for(cfg.incarnation, f"load{w}"),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+            )
+            for w in range(a.publishers)
+        ]
+        rng = np.random.default_rng(a.seed)
+        pool = 1 << 16
+        offsets = rng.integers(0, cfg.noise_size - a.d, size=pool, endpoint=True)
+        signs = rng.integers(0, 2, size=pool)
+        seeds = np.where(signs == 1, offsets, -(offsets + 1))
+        rewards = rng.normal(size=pool)
+        # Each record is [reward, seed, 1, update]; all but the update is packed once.
+        prefixes = [
+            b"\x94" + msgpack.packb(float(r)) + msgpack.packb(int(s)) + b"\x01"
+            for r, s in zip(rewards.tolist(), seeds.tolist(), strict=True)
+        ]
+        m = a.per_message
+        header = msgpack.Packer().pack_array_header(m)
+        send_t: list[float] = []
+        t0 = time.monotonic()
+        end = t0 + a.seconds
+        sent = 0
+        i = 0
+        w = 0
+        while True:
+            now = time.monotonic()
+            if now >= end:
+                break
+            due = int((now - t0) * a.rate)
+            if sent + m > due:
+                time.sleep(min(0.0005, (sent + m - due) / a.rate))
+                continue
+            upd = msgpack.packb(newest[0])
+            if i + m > pool:
+                i = 0
+            payload = header + b"".join(p + upd for p in prefixes[i : i + m])
+            i += m
+            pubs[w].put(payload)
+            w = (w + 1) % len(pubs)
+            send_t.append(time.monotonic())
+            sent += m
+        time.sleep(a.linger)
+        sub.undeclare()
+        for p in pubs:
+            p.undeclare()
+        json.dump(
+            {
+                "t0": t0,
+                "end": end,
+                "per_message": m,
+                "sent": sent,
+                "send_t": send_t,
+                "theta": theta_log,
+            },
+            sys.stdout,
+        )
+    finally:
+        session.close()
+
+
+# ---------------------------------------------------------------------------------- one point
+
+
+def baseline_tree(ref: str, where: Path) -> Path:
+    """learner/ and protocol/ of git revision `ref` laid out as an importable `dfd` package."""
+    root = where / f"baseline-{ref.replace('/', '_')}"
+    (root / "dfd").mkdir(parents=True)
+    archive = subprocess.run(
+        ["git", "-C", str(REPO), "archive", ref, "learner", "protocol"],
+        check=True,
+        capture_output=True,
+    ).stdout
+    subprocess.run(["tar", "-x", "-C", str(root / "dfd")], input=archive, check=True)
+    return root
+
+
+def run_point(
+    cfg: Config, rate: int, a: argparse.Namespace, tmp: Path, pythonpath: Path | None, tag: str
+) -> dict:
+    port = free_port()
+    run_id = f"load-{cfg.name}-{tag}-{rate}"
+    run_dir = tmp / run_id
+    env = dict(os.environ)
+    for k in [k for k in env if k.startswith("DFD_")]:
+        env.pop(k)
+    if pythonpath is not None:
+        env["PYTHONPATH"] = str(pythonpath)
+    learner_cmd = [
+        "taskset", "-c", str(a.learner_cpu),
+        sys.executable, "-c", "from dfd.learner.cli import main; main()", "serve",
+        "--env", cfg.env, "--hidden", cfg.hidden, "--batch-size", str(cfg.batch_size),
+        "--total-timesteps", str(10**12), "--eval-episodes", "0",
+        "--listen", f"tcp/127.0.0.1:{port}", "--run-id", run_id, "--run-dir", str(run_dir),
+        "--noise-size", str(a.noise_size), "--progress", "log",
+    ]  # fmt: skip
+    learner = subprocess.Popen(
+        learner_cmd, env=env, stdout=subprocess.DEVNULL, stderr=open(tmp / f"{run_id}.log", "w")
+    )
+    try:
+        client_cmd = [
+            "taskset", "-c", str(a.client_cpu), sys.executable, __file__, "_client",
+            "--port", str(port), "--run-id", run_id, "--rate", str(rate),
+            "--seconds", str(a.seconds), "--per-message", str(a.per_message),
+            "--publishers", str(a.publishers), "--d", str(cfg.d), "--linger", "1.0",
+        ]  # fmt: skip
+        client = subprocess.Popen(client_cmd, stdout=subprocess.PIPE, text=True)
+        # CPU of the learner over the measurement window, sampled from here.
+        time.sleep(a.warmup + 0.0)
+        while not (run_dir / "metrics.jsonl").exists() and client.poll() is None:
+            time.sleep(0.05)
+        cpu0, wall0 = cpu_seconds(learner.pid), time.monotonic()
+        spy = None
+        if a.py_spy:
+            spy = subprocess.Popen(
+                ["taskset", "-c", str(a.client_cpu), str(Path(sys.executable).with_name("py-spy")),
+                 "record", "--format", "raw", "--rate", "200", "--nonblocking",
+                 "--pid", str(learner.pid), "--duration", str(int(a.seconds - a.warmup)),
+                 "-o", str(a.py_spy / f"{run_id}.txt")],
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            )  # fmt: skip
+        out, _ = client.communicate(timeout=a.seconds + 120)
+        cpu1, wall1 = cpu_seconds(learner.pid), time.monotonic()
+        if spy is not None:
+            spy.wait(timeout=60)
+        if client.returncode != 0:
+            raise RuntimeError(f"client failed ({client.returncode})")
+    finally:
+        learner.send_signal(signal.SIGTERM)
+        try:
+            learner.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            learner.kill()
+            learner.wait()
+    log = json.loads(out)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    from dfd.learner.state import load_state
+
+    counters = load_state(run_dir / "checkpoint.npz").counters
+    return analyse(cfg, rate, a, log, summary, counters, (cpu1 - cpu0) / (wall1 - wall0))
+
+
+def analyse(cfg, rate, a, log, summary, counters, cpu) -> dict:
+    n = cfg.batch_size
+    t0 = log["t0"]
+    lo, hi = t0 + a.warmup, log["end"]
+    send_t = np.array(log["send_t"])
+    cum = np.arange(1, send_t.size + 1) * log["per_message"]  # records sent up to message k
+    theta = [(u, t) for u, t in log["theta"] if lo <= t <= hi]
+    updates_s = (theta[-1][0] - theta[0][0]) / (theta[-1][1] - theta[0][1]) if len(theta) > 1 else 0
+    lost_by = {
+        k.removeprefix("batcher_"): v
+        for k, v in counters.items()
+        if k in ("batcher_overflow_dropped", "batcher_stale_dropped", "batcher_discarded") and v
+    }
+    for k, v in summary["rejected_by_reason"].items():
+        if v and k != "too_stale":  # too_stale repeats batcher_stale_dropped
+            lost_by[k] = v
+    lost = sum(lost_by.values())
+    latency = []
+    if lost == 0:
+        for u, t in theta:
+            k = int(np.searchsorted(cum, u * n))  # message holding record u·N − 1 (0-based)
+            if u >= 1 and k < send_t.size:
+                latency.append(t - send_t[k])
+    lat = np.array(latency) * 1e3
+    return {
+        "config": cfg.name,
+        "rate": rate,
+        "sent": log["sent"],
+        "lost": lost,
+        "lost_by": lost_by,
+        "updates_s": updates_s,
+        "used_s": updates_s * n,
+        "p50_ms": float(np.percentile(lat, 50)) if lat.size else None,
+        "p99_ms": float(np.percentile(lat, 99)) if lat.size else None,
+        "cpu": cpu,
+        "updates": summary["updates"],
+    }
+
+
+def fmt(x, spec: str) -> str:
+    return "—" if x is None else format(x, spec)
+
+
+def main() -> None:
+    if len(sys.argv) > 1 and sys.argv[1] == "_client":
+        p = argparse.ArgumentParser()
+        for name, typ in (("port", int), ("run-id", str), ("rate", float), ("seconds", float),
+                          ("per-message", int), ("publishers", int), ("d", int),
+                          ("linger", float), ("seed", int)):  # fmt: skip
+            p.add_argument(f"--{name}", type=typ, default=0)
+        run_client(p.parse_args(sys.argv[2:]))
+        return
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--configs", default="hopper40,ant400", help=f"of {', '.join(CONFIGS)}")
+    p.add_argument("--rates", default="", help="offered records/s, comma separated")
+    p.add_argument("--seconds", type=float, default=6.0, help="sending time per point")
+    p.add_argument("--warmup", type=float, default=1.5, help="seconds not measured")
+    p.add_argument("--per-message", type=int, default=16, help="records per message")
+    p.add_argument("--publishers", type=int, default=8, help="worker keys the client uses")
+    p.add_argument("--noise-size", type=int, default=2**26)
+    p.add_argument("--learner-cpu", type=int, default=0)
+    p.add_argument("--client-cpu", type=int, default=1)
+    p.add_argument("--baseline", default="", help="git revision to measure side by side")
+    p.add_argument("--json", type=Path, help="also write the rows here")
+    p.add_argument("--py-spy", type=Path, help="profile the learner with py-spy into this dir")
+    a = p.parse_args()
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="dfd-load-") as td:
+        tmp = Path(td)
+        variants = [("this", None)]
+        if a.baseline:
+            variants.insert(0, (a.baseline, baseline_tree(a.baseline, tmp)))
+        print(f"load before: {os.getloadavg()[0]:.2f}", flush=True)
+        for name in a.configs.split(","):
+            cfg = CONFIGS[name]
+            for rate in [int(float(r)) for r in (a.rates or DEFAULT_RATES[name]).split(",")]:
+                for tag, path in variants:
+                    row = run_point(cfg, rate, a, tmp, path, tag.replace("/", "_"))
+                    row["learner"] = tag
+                    rows.append(row)
+                    print(json.dumps(row), flush=True)
+        print(f"load after: {os.getloadavg()[0]:.2f}", flush=True)
+    print()
+    print("| config | learner | offered rec/s | lost | updates/s | used rec/s | "
+          "p50 ms | p99 ms | learner CPU |")  # fmt: skip
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    for r in rows:
+        lost = f"{r['lost']:,}" + (f" ({', '.join(r['lost_by'])})" if r["lost"] else "")
+        print(
+            f"| {r['config']} | {r['learner']} | {r['rate']:,} | {lost} | "
+            f"{r['updates_s']:.1f} | {r['used_s']:,.0f} | {fmt(r['p50_ms'], '.2f')} | "
+            f"{fmt(r['p99_ms'], '.2f')} | {r['cpu']:.2f} |"
+        )
+    if a.json:
+        a.json.write_text(json.dumps(rows, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
