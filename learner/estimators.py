@@ -41,7 +41,7 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-from dfd.protocol.records import Result, split_seed
+from dfd.protocol.records import Result, ResultColumns, split_seed
 
 if TYPE_CHECKING:
     from dfd.learner.batcher import ThetaWindow
@@ -165,30 +165,33 @@ def estimate(
         raise ValueError("cannot estimate a gradient from an empty batch")
 
     n_in = len(results)
-    reward_n = np.empty(n_in)
-    length_n = np.empty(n_in, dtype=np.int64)
-    update_n = np.empty(n_in, dtype=np.int64)
-    offset_n = np.empty(n_in, dtype=np.int64)
-    sign_n = np.empty(n_in)
-    for i, r in enumerate(results):
-        if r.seed is None:
-            raise ValueError(
-                f"result {i} is an evaluation record (seed None); evaluations never enter a "
-                "gradient"
-            )
-        if r.update > update:
-            raise ValueError(f"result {i} is for update {r.update}, after the current {update}")
-        offset, sign = split_seed(r.seed)
-        if offset < 0 or offset + d > noise.size:
-            raise ValueError(
-                f"result {i}: noise offset {offset} with dim {d} is outside a table of "
-                f"{noise.size} entries"
-            )
-        reward_n[i] = r.reward
-        length_n[i] = r.length
-        update_n[i] = r.update
-        offset_n[i] = offset
-        sign_n[i] = sign
+    if isinstance(results, ResultColumns):
+        reward_n, length_n, update_n, offset_n, sign_n = _columns(results, update, d, noise.size)
+    else:
+        reward_n = np.empty(n_in)
+        length_n = np.empty(n_in, dtype=np.int64)
+        update_n = np.empty(n_in, dtype=np.int64)
+        offset_n = np.empty(n_in, dtype=np.int64)
+        sign_n = np.empty(n_in)
+        for i, r in enumerate(results):
+            if r.seed is None:
+                raise ValueError(
+                    f"result {i} is an evaluation record (seed None); evaluations never enter a "
+                    "gradient"
+                )
+            if r.update > update:
+                raise ValueError(f"result {i} is for update {r.update}, after the current {update}")
+            offset, sign = split_seed(r.seed)
+            if offset < 0 or offset + d > noise.size:
+                raise ValueError(
+                    f"result {i}: noise offset {offset} with dim {d} is outside a table of "
+                    f"{noise.size} entries"
+                )
+            reward_n[i] = r.reward
+            length_n[i] = r.length
+            update_n[i] = r.update
+            offset_n[i] = offset
+            sign_n[i] = sign
     if not np.all(np.isfinite(reward_n)):
         raise ValueError("rewards must be finite")
 
@@ -256,6 +259,10 @@ def estimate(
     lambda_dot_nu_n = np.empty(n)
     rows = max(1, CHUNK_ELEMENTS // d)
     eps_chunk = np.empty((min(rows, n), d))
+    data = getattr(noise, "data", None)
+    table = None
+    if isinstance(data, np.ndarray) and data.dtype == np.float32 and data.shape == (noise.size,):
+        table = np.lib.stride_tricks.sliding_window_view(data, d)  # row k is ε at offset k
     group_updates, group_of = np.unique(update_n, return_inverse=True)
     for k, u_k in enumerate(group_updates):
         nu = None if u_k == update else theta_u64 - _window_theta(window, int(u_k), d)
@@ -265,8 +272,11 @@ def estimate(
         for start in range(0, members.size, rows):
             idx = members[start : start + rows]
             eps = eps_chunk[: idx.size]
-            for j, i in enumerate(idx):
-                eps[j] = noise.get(int(offset_n[i]), d)
+            if table is None:
+                for j, i in enumerate(idx):
+                    eps[j] = noise.get(int(offset_n[i]), d)
+            else:  # the same rows, gathered in one call: offsets were checked above
+                eps[...] = table[offset_n[idx]]
             s = sign_n[idx]
             eps_sq = np.einsum("ij,ij->i", eps, eps)
             eps_nu = eps @ nu if nu is not None else np.zeros(idx.size)
@@ -307,6 +317,33 @@ def estimate(
         lambda_sq_n=lambda_sq_n,
         lambda_dot_nu_n=lambda_dot_nu_n,
     )
+
+
+def _columns(
+    results: ResultColumns, update: int, d: int, size: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(reward, length, update, offset, sign) of a batch held as columns, checked like the
+    per-result loop of `estimate` (same errors, first offending result named)."""
+    seed_n = results.seed_n
+    offset_n = np.where(seed_n >= 0, seed_n, np.invert(seed_n))  # ~s = −s − 1, no overflow
+    bad_n = results.eval_n | (results.update_n > update) | (offset_n < 0) | (offset_n > size - d)
+    if bad_n.any():
+        i = int(np.flatnonzero(bad_n)[0])
+        if results.eval_n[i]:
+            raise ValueError(
+                f"result {i} is an evaluation record (seed None); evaluations never enter a "
+                "gradient"
+            )
+        if results.update_n[i] > update:
+            raise ValueError(
+                f"result {i} is for update {results.update_n[i]}, after the current {update}"
+            )
+        raise ValueError(
+            f"result {i}: noise offset {offset_n[i]} with dim {d} is outside a table of "
+            f"{size} entries"
+        )
+    sign_n = np.where(seed_n >= 0, 1.0, -1.0)
+    return results.reward_n, results.length_n, results.update_n, offset_n, sign_n
 
 
 def _window_theta(window: ThetaWindow, update: int, d: int) -> np.ndarray:

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dfd.learner.batcher import Batcher, EvalTracker, ThetaWindow, Verdict
+from dfd.learner.batcher import VERDICTS, Batcher, EvalTracker, ThetaWindow, Verdict
 from dfd.learner.estimators import estimate
 from dfd.learner.optim import make_optimizer
 from dfd.learner.options import LearnerOptions
@@ -37,7 +37,7 @@ from dfd.protocol.keys import Keys, parse_results_key_worker
 from dfd.protocol.noise import NoiseTable
 from dfd.protocol.normalizer import RunningStat, decode_obs_delta
 from dfd.protocol.policy import PolicySpec
-from dfd.protocol.records import Result, decode_results, split_seed
+from dfd.protocol.records import Result, ResultColumns, decode_result_columns, split_seed
 from dfd.protocol.runconfig import RunConfig, encode_run_config
 from dfd.protocol.status import WorkerStatus, decode_status
 
@@ -53,6 +53,11 @@ THETA_REPEAT_S = 2.0
 STATUS_FRESH_S = 10.0
 """A worker's status counts in the metrics for this long (workers report every 2 s): a worker that
 left stops weighing on ``worker_busy_fraction``."""
+MAX_RESULT_KEYS = 100_000
+"""Parsed result keys remembered (one per worker process and learner incarnation)."""
+_FUTURE = VERDICTS.index(Verdict.FUTURE_REJECTED)
+_STALE = VERDICTS.index(Verdict.STALE_DROPPED)
+_EVALUATION = VERDICTS.index(Verdict.EVALUATION)
 MAX_TRACKED_WORKERS = 10_000
 """Workers whose last status is kept; statuses from more are dropped (``status_overflow``)."""
 """With no update for this long, θ_u is broadcast again. A worker that was not connected when θ_u
@@ -69,10 +74,11 @@ class _RateLimitedLog:
         self._seen: Counter[str] = Counter()
         self._last: dict[str, float] = {}
 
-    def warn(self, reason: str, msg: str, now: float) -> None:
-        self._seen[reason] += 1
+    def warn(self, reason: str, msg: str, now: float, count: int = 1) -> None:
+        before = self._seen[reason]
+        self._seen[reason] += count
         n = self._seen[reason]
-        if n <= self.first or now - self._last.get(reason, 0.0) >= self.every:
+        if before < self.first or now - self._last.get(reason, 0.0) >= self.every:
             self._last[reason] = now
             log.warning("rejected (%s, %d so far): %s", reason, n, msg)
 
@@ -112,6 +118,8 @@ class Learner:
         self.worker_status: dict[str, tuple[float, WorkerStatus]] = {}  # key: (when, last)
         self.results_by_worker: Counter[str] = Counter()
         self._rlog = _RateLimitedLog()
+        self._num_params = self.spec.num_params
+        self._result_keys: dict[str, tuple[int, str | None]] = {}
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -139,11 +147,16 @@ class Learner:
         return self.opts.total_timesteps - self.batcher.budget_timesteps
 
     def ingest_results(self, key: str, payload: bytes, now: float = 0.0) -> None:
-        try:
-            incarnation, worker = parse_results_key_worker(key)
-        except ProtocolError as exc:
-            self._reject("bad_key", str(exc), now)
-            return
+        parsed = self._result_keys.get(key)
+        if parsed is None:
+            try:
+                parsed = parse_results_key_worker(key)
+            except ProtocolError as exc:
+                self._reject("bad_key", str(exc), now)
+                return
+            if len(self._result_keys) < MAX_RESULT_KEYS:
+                self._result_keys[key] = parsed
+        incarnation, worker = parsed
         if incarnation != self.incarnation:
             self._reject(
                 "other_incarnation",
@@ -152,16 +165,55 @@ class Learner:
             )
             return
         try:
-            results = decode_results(payload)
+            results = decode_result_columns(payload)
         except ProtocolError as exc:
             self._reject("malformed", str(exc), now)
             return
-        accepted = 0
-        for r in results:
-            accepted += self.ingest_result(r, now)
+        accepted = self.ingest_columns(results, now)
         if worker is not None and accepted:
             if worker in self.results_by_worker or len(self.results_by_worker) < 10_000:
                 self.results_by_worker[worker] += accepted
+
+    def ingest_columns(self, results: ResultColumns, now: float = 0.0) -> int:
+        """`ingest_result` for each record in order, on whole arrays; returns how many were taken
+        in. Same verdicts, counters and pending results as one record at a time."""
+        n = len(results)
+        keep = np.ones(n, np.bool_)
+        if self.max_episode_steps is not None:
+            bad = results.length_n > self.max_episode_steps
+            if bad.any():
+                first = int(results.length_n[bad][0])
+                self._reject("bad_length", f"length {first} > the env's limit", now, int(bad.sum()))
+                keep &= ~bad
+        seed_n = results.seed_n
+        offset_n = np.where(seed_n >= 0, seed_n, np.invert(seed_n))  # ~s = −s − 1, no overflow
+        bad = (
+            keep
+            & ~results.eval_n
+            & ((offset_n < 0) | (offset_n > self.noise.size - self._num_params))
+        )
+        if bad.any():
+            first = int(seed_n[bad][0])
+            self._reject(
+                "bad_seed", f"seed {first} is outside the noise table", now, int(bad.sum())
+            )
+            keep &= ~bad
+        if not keep.all():
+            results = results.select(keep)
+        if not len(results):
+            return 0
+        code = self.batcher.add_columns(results, self.update)
+        counts = np.bincount(code, minlength=len(VERDICTS))
+        future, stale = int(counts[_FUTURE]), int(counts[_STALE])
+        if future:
+            first = int(results.update_n[code == _FUTURE][0])
+            self._reject("future_update", f"update {first} > current {self.update}", now, future)
+        if stale:
+            self.rejected["too_stale"] += stale
+        if counts[_EVALUATION]:
+            for i in np.flatnonzero(code == _EVALUATION).tolist():
+                self.evals.add(results[i])
+        return len(results) - future - stale
 
     def ingest_result(self, r: Result, now: float = 0.0) -> int:
         """Validate one record and hand it to the batcher; 1 if it was taken in, else 0."""
@@ -230,9 +282,9 @@ class Learner:
             for key, (_, s) in self.worker_status.items()
         }
 
-    def _reject(self, reason: str, msg: str, now: float) -> None:
-        self.rejected[reason] += 1
-        self._rlog.warn(reason, msg, now)
+    def _reject(self, reason: str, msg: str, now: float, count: int = 1) -> None:
+        self.rejected[reason] += count
+        self._rlog.warn(reason, msg, now, count)
 
     # ------------------------------------------------------------------ the update
     def ready(self) -> bool:
@@ -263,11 +315,12 @@ class Learner:
         for u in [u for u in self.update_timesteps if u < self.update - 10_000]:
             del self.update_timesteps[u]
         self.last_estimate = est
-        rewards = np.array([r.reward for r in batch], dtype=np.float64)
+        columns = ResultColumns.from_results(batch)  # the batch itself when it is columns
+        rewards = columns.reward_n
         return {
             "batch_return_mean": float(rewards.mean()) if rewards.size else None,
             "batch_return_max": float(rewards.max()) if rewards.size else None,
-            "batch_length_mean": float(np.mean([r.length for r in batch])) if batch else None,
+            "batch_length_mean": float(columns.length_n.mean()) if rewards.size else None,
             "delayed_fraction": float(est.delayed_fraction),
             "mean_staleness": float(est.mean_staleness),
             "grad_norm": float(np.linalg.norm(est.grad)),
@@ -559,9 +612,8 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
                     learner.ingest_obs(m.payload, now)
                 else:
                     learner.ingest_status(m.key, m.payload, now)
-            learner.rejected["inbox_overflow"] = transport.inbox.overflow
-            if learner.rejected["inbox_overflow"] == 0:
-                del learner.rejected["inbox_overflow"]
+            for reason, n in transport.inbox.dropped().items():
+                learner.rejected[reason] = n
             for u, mean, _n in learner.completed_evals():
                 pending_eval = (u, mean)
             while learner.ready() and learner.budget_left > 0:

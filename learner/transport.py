@@ -3,7 +3,8 @@
 Subscriptions are callbacks that only copy the payload into a bounded inbox (`Inbox`), so Zenoh's
 threads always drain: with BLOCK congestion control a consumer that stalls makes the publisher's
 transport close after 5 s. Decoding and validation happen on the learner's own loop. When the
-inbox is full (the learner is far behind), new messages are dropped and counted, never blocking.
+inbox is full (the learner is far behind), new messages are dropped and counted (result records
+by the count each message declares), never blocking.
 
 θ goes out with DROP congestion control: a worker that does not drain (stopped, or on a link
 slower than the θ messages) misses θ messages instead of holding the learner's put. With BLOCK,
@@ -41,21 +42,60 @@ class Message:
     payload: bytes
 
 
-class Inbox:
-    """A bounded multi-producer queue that never blocks its producers (Zenoh callbacks)."""
+DEFAULT_INBOX_MESSAGES = 200_000
+DEFAULT_INBOX_BYTES = 64 * 2**20
 
-    def __init__(self, max_messages: int = 200_000) -> None:
+
+def declared_records(payload: bytes) -> int:
+    """How many records a results payload declares (its msgpack array header), without decoding
+    it: the count of a batch, 1 for a bare record or anything else."""
+    if len(payload) < 2:
+        return 1
+    b = payload[0]
+    if 0x90 <= b <= 0x9F:
+        n, first = b & 0x0F, payload[1]
+    elif b == 0xDC and len(payload) >= 4:
+        n, first = int.from_bytes(payload[1:3], "big"), payload[3]
+    elif b == 0xDD and len(payload) >= 6:
+        n, first = int.from_bytes(payload[1:5], "big"), payload[5]
+    else:
+        return 1
+    return n if 0x90 <= first <= 0x9F or first in (0xDC, 0xDD) else 1
+
+
+class Inbox:
+    """A bounded multi-producer queue that never blocks its producers (Zenoh callbacks).
+
+    At most `max_messages` messages and `max_bytes` payload bytes wait; a message that arrives at
+    a full inbox is dropped and counted (`dropped`): result records by the count their message
+    declares, other messages one each. The learner's loop empties the inbox on every pass, so it
+    fills only while the loop is held up for long (a checkpoint on a slow disk, a stopped process).
+    """
+
+    def __init__(
+        self, max_messages: int = DEFAULT_INBOX_MESSAGES, max_bytes: int = DEFAULT_INBOX_BYTES
+    ) -> None:
         self._q: deque[Message] = deque()
         self._max = max_messages
+        self._max_bytes = max_bytes
+        self._bytes = 0
         self._cond = threading.Condition()
         self.overflow = 0
+        """Messages dropped, of any kind."""
+        self._dropped_records = 0
+        self._dropped_other: dict[str, int] = {}
 
     def put(self, msg: Message) -> None:
         with self._cond:
-            if len(self._q) >= self._max:
+            if len(self._q) >= self._max or self._bytes + len(msg.payload) > self._max_bytes:
                 self.overflow += 1
+                if msg.kind == RESULTS:
+                    self._dropped_records += declared_records(msg.payload)
+                else:
+                    self._dropped_other[msg.kind] = self._dropped_other.get(msg.kind, 0) + 1
                 return
             self._q.append(msg)
+            self._bytes += len(msg.payload)
             self._cond.notify()
 
     def drain(self, timeout: float = 0.0) -> list[Message]:
@@ -65,6 +105,16 @@ class Inbox:
                 self._cond.wait(timeout)
             out = list(self._q)
             self._q.clear()
+            self._bytes = 0
+            return out
+
+    def dropped(self) -> dict[str, int]:
+        """What a full inbox dropped, by reason: ``inbox_overflow`` counts result records,
+        ``inbox_overflow_<kind>`` other messages; only reasons with drops appear."""
+        with self._cond:
+            out = {f"inbox_overflow_{k}": n for k, n in self._dropped_other.items()}
+            if self._dropped_records:
+                out["inbox_overflow"] = self._dropped_records
             return out
 
     def __len__(self) -> int:
@@ -162,7 +212,7 @@ def open_learner_transport(
     connect: tuple[str, ...],
     config_file: Path | None,
     multicast: bool,
-    inbox_size: int = 200_000,
+    inbox_size: int = DEFAULT_INBOX_MESSAGES,
 ) -> Iterator[LearnerTransport]:
     config = build_config(
         mode=mode, listen=listen, connect=connect, config_file=config_file, multicast=multicast

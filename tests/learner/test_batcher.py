@@ -10,13 +10,14 @@ from hypothesis import strategies as st
 from dfd.learner.batcher import (
     BUDGET_VERDICTS,
     DEFAULT_MAX_STALENESS,
+    VERDICTS,
     Batcher,
     EvalTracker,
     ThetaWindow,
     Verdict,
 )
 from dfd.learner.estimators import METHODS
-from dfd.protocol.records import Result
+from dfd.protocol.records import Result, ResultColumns
 
 
 def res(update: int, seed: int | None = 0, length: int = 10, reward: float = 1.0) -> Result:
@@ -342,3 +343,118 @@ def test_ready_accounts_for_results_leaving_the_window():
     # at update 2 the remaining results (from update 0) are two updates old: out of the window
     assert not b.ready(2)
     assert b.counts[Verdict.STALE_DROPPED] == 2
+
+
+# -- the columnar pending store against a one-result-at-a-time reference -------------------------
+
+
+class ReferenceBatcher:
+    """The batch rule one Result at a time, as plainly as it can be written."""
+
+    def __init__(self, batch_size: int, max_staleness: int, method: str, max_pending: int):
+        self.n, self.max_staleness, self.method, self.max_pending = (
+            batch_size,
+            max_staleness,
+            method,
+            max_pending,
+        )
+        self.pending: list[Result] = []
+        self.current = 0
+        self.counts = dict.fromkeys(Verdict, 0)
+        self.timesteps = dict.fromkeys(Verdict, 0)
+
+    def fate(self, r: Result) -> Verdict:
+        staleness = self.current - r.update
+        if staleness > self.max_staleness:
+            return Verdict.STALE_DROPPED
+        if staleness > 0 and self.method != "dfd":
+            return Verdict.DISCARDED
+        return Verdict.ACCEPTED
+
+    def count(self, r: Result, v: Verdict, sign: int = 1) -> None:
+        self.counts[v] += sign
+        self.timesteps[v] += sign * r.length
+
+    def advance(self, current: int) -> None:
+        self.current = current
+        kept = []
+        for r in self.pending:
+            v = self.fate(r)
+            if v is Verdict.ACCEPTED:
+                kept.append(r)
+            else:
+                self.count(r, Verdict.ACCEPTED, -1)
+                self.count(r, v)
+        self.pending = kept
+
+    def add(self, r: Result, current: int) -> Verdict:
+        self.advance(current)
+        if r.update > current:
+            v = Verdict.FUTURE_REJECTED
+        elif r.seed is None:
+            v = Verdict.EVALUATION
+        else:
+            v = self.fate(r)
+        self.count(r, v)
+        if v is Verdict.ACCEPTED:
+            self.pending.append(r)
+        while len(self.pending) > self.max_pending:
+            old = self.pending.pop(0)
+            self.count(old, Verdict.ACCEPTED, -1)
+            self.count(old, Verdict.OVERFLOW_DROPPED)
+        return v
+
+    def take(self, current: int) -> list[Result] | None:
+        self.advance(current)
+        if len(self.pending) < self.n:
+            return None
+        batch, self.pending = self.pending[: self.n], self.pending[self.n :]
+        return batch
+
+
+@pytest.mark.parametrize("method", METHODS)
+@settings(max_examples=60, deadline=None)
+@given(
+    batch_size=st.integers(1, 5),
+    max_staleness=st.integers(0, 4),
+    messages=st.lists(
+        st.tuples(
+            st.integers(0, 2),  # how far the current update advances before this message
+            st.lists(
+                st.tuples(st.integers(-1, 6), st.booleans(), st.integers(1, 2**40)),
+                min_size=1,
+                max_size=12,
+            ),  # (staleness, evaluation, length) of each record
+            st.integers(0, 3),  # batches to try to take after it
+        ),
+        max_size=25,
+    ),
+)
+def test_columns_match_one_result_at_a_time(method, batch_size, max_staleness, messages) -> None:
+    """Whole messages through add_columns give the verdicts, counters, batches and pending
+    results of adding their records one by one to the reference."""
+    max_pending = 3 * batch_size
+    b = Batcher(batch_size, max_staleness, method, max_pending=max_pending)
+    ref = ReferenceBatcher(batch_size, max_staleness, method, max_pending)
+    current, i = 0, 0
+    for advance, records, takes in messages:
+        current += advance
+        rs = []
+        for staleness, is_eval, length in records:
+            rs.append(
+                Result(float(i) / 3, None if is_eval else i, length, max(0, current - staleness))
+            )
+            i += 1
+        codes = b.add_columns(ResultColumns.from_results(rs), current)
+        assert [VERDICTS[c] for c in codes] == [ref.add(r, current) for r in rs]
+        for _ in range(takes):
+            want = ref.take(current)
+            assert b.ready(current) == (want is not None)
+            if want is not None:
+                assert b.take(current) == want
+        assert b.counts == ref.counts and b.timesteps == ref.timesteps
+        assert b.pending_results() == ref.pending
+        assert list(b.pending_columns()) == ref.pending
+    b.ready(current + 3)
+    ref.advance(current + 3)
+    assert b.counts == ref.counts and b.pending_results() == ref.pending

@@ -11,7 +11,7 @@ from dfd.learner import estimators
 from dfd.learner.batcher import ThetaWindow
 from dfd.learner.estimators import METHODS, centered_ranks, estimate
 from dfd.protocol.noise import NoiseTable
-from dfd.protocol.records import Result
+from dfd.protocol.records import Result, ResultColumns
 
 SIGMA = 0.02
 
@@ -393,3 +393,41 @@ def test_dfd_needs_the_theta_of_every_delayed_result(noise: NoiseTable) -> None:
         run("dfd", results, thetas, noise, window=short)
     # fd never looks the old θ up: the delayed result is discarded
     assert run("fd", results, thetas, noise, window=short).discarded == 1
+
+
+class OffsetNoise:
+    """The table seen only through `get` (one slice per result): the per-result path."""
+
+    def __init__(self, table: NoiseTable) -> None:
+        self.size, self._table = table.size, table
+
+    def get(self, offset: int, dim: int) -> np.ndarray:
+        return self._table.get(offset, dim)
+
+
+@pytest.mark.parametrize("chunk_elements", [None, 100])
+@pytest.mark.parametrize("method", METHODS)
+def test_columns_and_gathered_noise_are_bit_identical(
+    method: str, chunk_elements: int | None, noise: NoiseTable, monkeypatch
+) -> None:
+    """A batch as columns with ε gathered from the table in one call gives exactly the estimate
+    of the same batch as Result objects with ε read offset by offset."""
+    if chunk_elements is not None:
+        monkeypatch.setattr(estimators, "CHUNK_ELEMENTS", chunk_elements)
+    rng = np.random.default_rng(4)
+    thetas = theta_history(rng, 41, updates=7, step=0.1)
+    results = perturbed_results(rng, noise, thetas, list(rng.integers(0, 5, 50)), np.sum)
+    results[-1] = Result(2.5, -1, 7, len(thetas) - 1)
+    fast = run(method, ResultColumns.from_results(results), thetas, noise)
+    ref = run(method, results, thetas, OffsetNoise(noise))
+    for name in ("grad", "weights_n", "lambda_sq_n", "lambda_dot_nu_n"):
+        assert getattr(fast, name).tobytes() == getattr(ref, name).tobytes(), name
+    for name in ("used", "discarded", "delayed", "mean_staleness", "r_ref", "timesteps_used"):
+        assert getattr(fast, name) == getattr(ref, name), name
+    bad = [*results[:3], Result(1.0, None, 5, 2)], [*results[:3], Result(1.0, 5, 5, 9)]
+    for batch in (*bad, [*results[:3], Result(1.0, seed_of(noise.size - 40, 1), 5, 2)]):
+        with pytest.raises(ValueError) as want:
+            run(method, batch, thetas, noise)
+        with pytest.raises(ValueError) as got:
+            run(method, ResultColumns.from_results(batch), thetas, noise)
+        assert str(got.value) == str(want.value)

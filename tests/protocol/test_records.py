@@ -17,7 +17,9 @@ from dfd.protocol.records import (
     MAX_BATCH_RECORDS,
     MAX_RECORD_BYTES,
     Result,
+    ResultColumns,
     decode_result,
+    decode_result_columns,
     decode_results,
     encode_result,
     encode_results,
@@ -287,3 +289,65 @@ def test_batch_with_one_bad_record_names_it() -> None:
         decode_results(data)
     with pytest.raises(ProtocolError, match="record 1"):
         decode_results(msgpack.packb([[1.0, 0, 1, 0], 7]))
+
+
+# -- columns ----------------------------------------------------------------------------------
+
+
+def _both(data: bytes) -> tuple[object, object]:
+    """What decode_results and decode_result_columns make of `data`: records or the error text."""
+    out = []
+    for decode in (decode_results, decode_result_columns):
+        try:
+            out.append(list(decode(data)))
+        except ProtocolError as e:
+            out.append(f"ProtocolError: {e}")
+    return out[0], out[1]
+
+
+@st.composite
+def batches_and_mutations(draw: st.DrawFn) -> bytes:
+    rs = draw(st.lists(results | typical, min_size=1, max_size=12))
+    data = encode_results(rs) if len(rs) > 1 or draw(st.booleans()) else encode_result(rs[0])
+    return mutate(draw, data) if draw(st.booleans()) else data
+
+
+@settings(max_examples=800, deadline=None)
+@given(batches_and_mutations() | st.binary(max_size=60))
+def test_columns_decode_exactly_what_decode_results_does(data: bytes) -> None:
+    ref, cols = _both(data)
+    assert cols == ref
+    if isinstance(ref, list):  # the same values with the same types, bit for bit
+        assert all(_same(a, b) for a, b in zip(ref, cols, strict=True))
+
+
+@pytest.mark.parametrize(
+    "records",
+    [
+        [[1.0, 2, 0, 1]],  # length 0
+        [[1.0, 2, 1, -1]],  # negative update
+        [[1.0, 2**64 - 1, 1, 1]],  # seed beyond int64
+        [[1.0, 2, 2**63, 1]],  # length beyond int64
+        [[True, 2, 1, 1]],  # bool reward
+        [[1.0, 2, 1]],  # three fields
+        [[1.0, 2, 1, 1], [1.0, 2, 1]],  # arities differ
+        [[1.0, 2, 1, 1], "abcd"],  # a string is not a record
+        [[math.nan, 2, 1, 1]],
+        [[1.0, 2.0, 1, 1]],  # float seed
+        [1.0, 2, 1, 1],  # a bare record
+        [[3, None, 1, 1], [2.5, -7, 4, 0]],  # int reward, evaluation record
+    ],
+)
+def test_columns_fall_back_to_the_reference_decoder(records: list) -> None:
+    ref, cols = _both(msgpack.packb(records))
+    assert cols == ref
+
+
+def test_columns_are_a_sequence_of_results() -> None:
+    rs = [Result(0.5, 3, 2, 1), Result(-1.0, None, 7, 0), Result(2.0, -(2**63), 1, 2)]
+    cols = ResultColumns.from_results(rs)
+    assert len(cols) == 3 and cols == rs and list(cols) == rs and cols[-1] == rs[-1]
+    assert cols[1:] == rs[1:] and cols.select(np.array([True, False, True])) == [rs[0], rs[2]]
+    assert cols != rs[:2] and ResultColumns.empty() == []
+    with pytest.raises(IndexError):
+        cols[3]

@@ -1,0 +1,183 @@
+"""The learner's ingest of whole result messages, against the same records one at a time, and
+what it does when results arrive faster than updates use them."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dfd.learner.batcher import Verdict
+from dfd.learner.options import LearnerOptions
+from dfd.learner.service import Learner
+from dfd.learner.transport import RESULTS, STATUS, Inbox, Message, declared_records
+from dfd.protocol.errors import ProtocolError
+from dfd.protocol.keys import Keys, parse_results_key_worker
+from dfd.protocol.records import Result, decode_results, encode_result, encode_results
+
+MAX_STEPS = 50
+KEYS = Keys("ing")
+
+
+def make(method: str = "dfd", batch_size: int = 8, **kw) -> Learner:
+    opts = LearnerOptions(
+        env="InvertedPendulum-v5",
+        run_id="ing",
+        policy="linear",
+        noise_size=2**20,
+        batch_size=batch_size,
+        method=method,
+        **{"max_staleness": 3, **kw},
+    ).validate()
+    return Learner.create(opts, 4, 1, MAX_STEPS)
+
+
+class PlainNoise:
+    """The noise table behind its per-offset interface only (no `data` to gather from)."""
+
+    def __init__(self, table) -> None:
+        self.size, self._table = table.size, table
+
+    def get(self, offset: int, dim: int) -> np.ndarray:
+        return self._table.get(offset, dim)
+
+    def valid_offset(self, offset, dim) -> bool:
+        return self._table.valid_offset(offset, dim)
+
+
+def one_by_one(learner: Learner, key: str, payload: bytes) -> None:
+    """The ingest of a message as a loop over its records (`ingest_result` each)."""
+    try:
+        incarnation, worker = parse_results_key_worker(key)
+    except ProtocolError:
+        learner.rejected["bad_key"] += 1
+        return
+    if incarnation != learner.incarnation:
+        learner.rejected["other_incarnation"] += 1
+        return
+    try:
+        results = decode_results(payload)
+    except ProtocolError:
+        learner.rejected["malformed"] += 1
+        return
+    accepted = sum(learner.ingest_result(r) for r in results)
+    if worker is not None and accepted:
+        learner.results_by_worker[worker] += accepted
+
+
+def messages(learner: Learner, rng: np.random.Generator, update: int, count: int):
+    """(key, payload) of `count` messages of mixed records: fresh, delayed, too stale, future,
+    evaluations, bad lengths and seeds, with now and then a malformed or foreign message."""
+    d, size = learner.spec.num_params, learner.noise.size
+    for _ in range(count):
+        worker = f"w{rng.integers(3)}"
+        key = KEYS.results_for(learner.incarnation, worker)
+        kind = rng.random()
+        if kind < 0.05:
+            yield (
+                KEYS.results_for(learner.incarnation + 1, worker),
+                encode_result(Result(1.0, 0, 1, 0)),
+            )
+            continue
+        if kind < 0.08:
+            yield key, b"\x93\x01\x02"
+            continue
+        rs = []
+        for _ in range(int(rng.integers(1, 20))):
+            u = max(0, update - int(rng.integers(-1, 7)))
+            r = rng.random()
+            seed = int(rng.integers(0, size - d)) * (1 if rng.random() < 0.5 else -1)
+            length = int(rng.integers(1, MAX_STEPS + 1))
+            if r < 0.05:
+                seed = None
+            elif r < 0.08:
+                length = MAX_STEPS + 1
+            elif r < 0.11:
+                seed = size - d + 1 + int(rng.integers(0, 5))
+            rs.append(Result(float(rng.normal() * 10), seed, length, u))
+        yield key, encode_results(rs) if len(rs) > 1 or rng.random() < 0.5 else encode_result(rs[0])
+
+
+@pytest.mark.parametrize("method", ["dfd", "fd", "es"])
+def test_whole_messages_give_what_one_record_at_a_time_gives(method: str) -> None:
+    """Same θ bit for bit after every update, same metrics, counters, rejections, evaluations
+    and pending results. The reference also takes its batches as Result lists and reads ε
+    one offset at a time."""
+    fast, ref = make(method), make(method)
+    ref.incarnation = fast.incarnation
+    ref.noise = PlainNoise(ref.noise)
+    take = ref.batcher.take
+    ref.batcher.take = lambda u: list(take(u))
+    rng = np.random.default_rng(3)
+    updates = 0
+    for round_ in range(40):
+        for key, payload in messages(fast, rng, fast.update, 6):
+            fast.ingest_results(key, payload, now=float(round_))
+            one_by_one(ref, key, payload)
+        while fast.ready():
+            assert ref.ready()
+            assert fast.step() == ref.step()
+            assert fast.theta.tobytes() == ref.theta.tobytes()
+            updates += 1
+        assert not ref.ready()
+    assert updates >= 20
+    assert fast.batcher.counters() == ref.batcher.counters()
+    assert fast.rejected == ref.rejected and fast.results_by_worker == ref.results_by_worker
+    assert fast.batcher.pending_results() == ref.batcher.pending_results()
+    assert {u: fast.evals.returns(u) for u in fast.evals.updates()} == {
+        u: ref.evals.returns(u) for u in ref.evals.updates()
+    }
+    for reason in ("bad_length", "bad_seed", "future_update", "malformed", "other_incarnation"):
+        assert fast.rejected[reason] > 0, reason
+
+
+def test_a_flood_still_updates_and_every_result_has_one_fate() -> None:
+    """Results arrive ten times faster than updates use them: pending stays bounded (the oldest
+    are dropped as overflow), an update follows every drain that completes a batch, and every
+    record offered ends under exactly one counted fate."""
+    learner = make(batch_size=10, max_staleness=50)
+    b = learner.batcher
+    key = KEYS.results_for(learner.incarnation, "flood")
+    rng = np.random.default_rng(5)
+    d, size = learner.spec.num_params, learner.noise.size
+    offered = 0
+    for _drain in range(60):
+        for _ in range(10):  # one drain: 10 messages of 10 fresh records each
+            rs = [
+                Result(float(rng.normal()), int(rng.integers(0, size - d)), 1, learner.update)
+                for _ in range(10)
+            ]
+            offered += len(rs)
+            learner.ingest_results(key, encode_results(rs))
+            assert len(b.pending_results()) <= b.max_pending
+        before = learner.update
+        learner.step()  # the loop makes one update per drain here: ten times too few
+        assert learner.update == before + 1
+    counts = b.counts
+    assert counts[Verdict.OVERFLOW_DROPPED] > 0 and learner.update == 60
+    validation = sum(v for k, v in learner.rejected.items() if k != "too_stale")
+    assert offered == validation + sum(counts.values())
+    assert counts[Verdict.ACCEPTED] == b.taken + len(b.pending_results())
+    assert b.taken == 60 * 10 and len(b.pending_results()) == b.max_pending - 10
+    assert counts[Verdict.STALE_DROPPED] == learner.rejected["too_stale"] == 0
+
+
+def test_the_inbox_is_bounded_and_counts_the_records_it_drops() -> None:
+    batch = encode_results([Result(1.0, 0, 1, 0)] * 16)
+    big = encode_results([Result(1.0, 0, 1, 0)] * 300)  # a 0xdc array header
+    inbox = Inbox(max_messages=3, max_bytes=10**6)
+    for _ in range(5):
+        inbox.put(Message(RESULTS, "k", batch))
+    inbox.put(Message(RESULTS, "k", big))
+    inbox.put(Message(RESULTS, "k", encode_result(Result(1.0, 0, 1, 0))))
+    inbox.put(Message(STATUS, "s", b"x"))
+    assert len(inbox) == 3 and inbox.overflow == 5
+    assert inbox.dropped() == {"inbox_overflow": 2 * 16 + 300 + 1, "inbox_overflow_status": 1}
+    assert len(inbox.drain()) == 3 and len(inbox) == 0
+    by_bytes = Inbox(max_messages=100, max_bytes=len(batch) + 10)
+    by_bytes.put(Message(RESULTS, "k", batch))
+    by_bytes.put(Message(RESULTS, "k", batch))
+    assert len(by_bytes) == 1 and by_bytes.dropped() == {"inbox_overflow": 16}
+    by_bytes.drain()
+    by_bytes.put(Message(RESULTS, "k", batch))  # room again once drained
+    assert len(by_bytes) == 1
+    assert declared_records(b"") == 1 and declared_records(b"\x94\xcb") == 1
