@@ -29,6 +29,7 @@ the ratio comes from one run on the same noisy machine.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
@@ -256,15 +257,21 @@ def run_point(
     finally:
         learner.send_signal(signal.SIGTERM)
         try:
-            learner.wait(timeout=60)
+            learner.wait(timeout=a.stop_timeout)
         except subprocess.TimeoutExpired:
             learner.kill()
             learner.wait()
     log = json.loads(out)
-    summary = json.loads((run_dir / "summary.json").read_text())
-    from dfd.learner.state import load_state
+    summary_path = run_dir / "summary.json"
+    if not summary_path.exists():  # killed before its backlog was through: losses unknown
+        tail = (tmp / f"{run_id}.log").read_text().splitlines()[-3:]
+        print(f"{run_id}: no summary.json; learner log ends {tail}", file=sys.stderr)
+        summary, counters = None, None
+    else:
+        from dfd.learner.state import load_state
 
-    counters = load_state(run_dir / "checkpoint.npz").counters
+        summary = json.loads(summary_path.read_text())
+        counters = load_state(run_dir / "checkpoint.npz").counters
     return analyse(cfg, rate, a, log, summary, counters, (cpu1 - cpu0) / (wall1 - wall0))
 
 
@@ -276,15 +283,19 @@ def analyse(cfg, rate, a, log, summary, counters, cpu) -> dict:
     cum = np.arange(1, send_t.size + 1) * log["per_message"]  # records sent up to message k
     theta = [(u, t) for u, t in log["theta"] if lo <= t <= hi]
     updates_s = (theta[-1][0] - theta[0][0]) / (theta[-1][1] - theta[0][1]) if len(theta) > 1 else 0
-    lost_by = {
-        k.removeprefix("batcher_"): v
-        for k, v in counters.items()
-        if k in ("batcher_overflow_dropped", "batcher_stale_dropped", "batcher_discarded") and v
-    }
-    for k, v in summary["rejected_by_reason"].items():
-        if v and k != "too_stale":  # too_stale repeats batcher_stale_dropped
-            lost_by[k] = v
-    lost = sum(lost_by.values())
+    lost_by: dict[str, int] = {}
+    lost = None
+    if summary is not None:
+        lost_by = {
+            k.removeprefix("batcher_"): v
+            for k, v in counters.items()
+            if k in ("batcher_overflow_dropped", "batcher_stale_dropped", "batcher_discarded")
+            and v
+        }
+        for k, v in summary["rejected_by_reason"].items():
+            if v and k != "too_stale":  # too_stale repeats batcher_stale_dropped
+                lost_by[k] = v
+        lost = sum(lost_by.values())
     latency = []
     if lost == 0:
         for u, t in theta:
@@ -303,7 +314,7 @@ def analyse(cfg, rate, a, log, summary, counters, cpu) -> dict:
         "p50_ms": float(np.percentile(lat, 50)) if lat.size else None,
         "p99_ms": float(np.percentile(lat, 99)) if lat.size else None,
         "cpu": cpu,
-        "updates": summary["updates"],
+        "updates": summary["updates"] if summary else None,
     }
 
 
@@ -332,10 +343,13 @@ def main() -> None:
     p.add_argument("--client-cpu", type=int, default=1)
     p.add_argument("--baseline", default="", help="git revision to measure side by side")
     p.add_argument("--json", type=Path, help="also write the rows here")
+    p.add_argument("--keep", action="store_true", help="keep the run dirs and logs")
+    p.add_argument("--stop-timeout", type=float, default=30.0, help="for the learner's exit")
     p.add_argument("--py-spy", type=Path, help="profile the learner with py-spy into this dir")
     a = p.parse_args()
     rows = []
-    with tempfile.TemporaryDirectory(prefix="dfd-load-") as td:
+    keep = contextlib.nullcontext(tempfile.mkdtemp(prefix="dfd-load-"))
+    with keep if a.keep else tempfile.TemporaryDirectory(prefix="dfd-load-") as td:
         tmp = Path(td)
         variants = [("this", None)]
         if a.baseline:
@@ -355,7 +369,10 @@ def main() -> None:
           "p50 ms | p99 ms | learner CPU |")  # fmt: skip
     print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     for r in rows:
-        lost = f"{r['lost']:,}" + (f" ({', '.join(r['lost_by'])})" if r["lost"] else "")
+        if r["lost"] is None:
+            lost = "? (killed with a backlog)"
+        else:
+            lost = f"{r['lost']:,}" + (f" ({', '.join(r['lost_by'])})" if r["lost"] else "")
         print(
             f"| {r['config']} | {r['learner']} | {r['rate']:,} | {lost} | "
             f"{r['updates_s']:.1f} | {r['used_s']:,.0f} | {fmt(r['p50_ms'], '.2f')} | "

@@ -181,3 +181,24 @@ def test_the_inbox_is_bounded_and_counts_the_records_it_drops() -> None:
     by_bytes.put(Message(RESULTS, "k", batch))  # room again once drained
     assert len(by_bytes) == 1
     assert declared_records(b"") == 1 and declared_records(b"\x94\xcb") == 1
+
+
+def test_a_batch_with_results_max_staleness_old_updates() -> None:
+    """θ_{u+1} entering the window evicts θ_{u − max_staleness}; the batch's diagnostics read
+    the θ of its oldest results before that."""
+    learner = make(batch_size=4, max_staleness=3)
+    key = KEYS.results_for(learner.incarnation, "w")
+    d, size = learner.spec.num_params, learner.noise.size
+    rng = np.random.default_rng(8)
+
+    def four(u: int) -> bytes:
+        rs = [Result(float(rng.normal()), int(rng.integers(0, size - d)), 1, u) for _ in range(4)]
+        return encode_results(rs)
+
+    for u in (0, 1, 2):  # three updates from fresh results
+        learner.ingest_results(key, four(u))
+        learner.step()
+    learner.ingest_results(key, four(0))  # then a batch of results of θ_0
+    fields = learner.step()
+    assert learner.update == 4 and fields["mean_staleness"] == 3.0
+    assert fields["nu_over_sigma_eps"] > 0
