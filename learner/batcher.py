@@ -313,6 +313,22 @@ class _PendingColumns:
         self._update[t : t + k] = cols.update_n
         self._tail = t + k
 
+    def push_one(self, r: Result) -> None:
+        if self._tail == self._reward.shape[0]:
+            self.push(ResultColumns.from_results([r]))
+            return
+        t = self._tail
+        self._reward[t], self._seed[t], self._length[t], self._update[t] = (
+            r.reward,
+            r.seed,
+            r.length,
+            r.update,
+        )
+        self._tail = t + 1
+
+    def oldest_length(self) -> int:
+        return int(self._length[self._head])
+
     def pop(self, k: int) -> ResultColumns:
         """The oldest `k` as a private copy, removed."""
         out = self.view(k).select(np.arange(k))
@@ -386,9 +402,25 @@ class Batcher:
     # -- arrivals ---------------------------------------------------------------------------
 
     def add(self, result: Result, current_update: int) -> Verdict:
-        return VERDICTS[
-            int(self.add_columns(ResultColumns.from_results([result]), current_update)[0])
-        ]
+        self._advance(current_update)
+        staleness = current_update - result.update
+        if staleness < 0:
+            verdict = Verdict.FUTURE_REJECTED
+        elif result.seed is None:
+            verdict = Verdict.EVALUATION
+        elif staleness > self.max_staleness:
+            verdict = Verdict.STALE_DROPPED
+        elif staleness > 0 and self.method != "dfd":
+            verdict = Verdict.DISCARDED
+        else:
+            verdict = Verdict.ACCEPTED
+            self._pending.push_one(result)
+        self._counts[verdict] += 1
+        self._timesteps[verdict] += result.length
+        if len(self._pending) > self.max_pending:
+            self._move(self._pending.oldest_length(), 1, Verdict.OVERFLOW_DROPPED)
+            self._pending.drop(1)
+        return verdict
 
     def add_columns(self, results: ResultColumns, current_update: int) -> np.ndarray:
         """`add` for each result in order; returns their verdicts as int8 indices into VERDICTS.

@@ -431,10 +431,11 @@ class ReferenceBatcher:
     ),
 )
 def test_columns_match_one_result_at_a_time(method, batch_size, max_staleness, messages) -> None:
-    """Whole messages through add_columns give the verdicts, counters, batches and pending
-    results of adding their records one by one to the reference."""
+    """Whole messages through add_columns, and their records through add one by one, give the
+    verdicts, counters, batches and pending results of the reference."""
     max_pending = 3 * batch_size
     b = Batcher(batch_size, max_staleness, method, max_pending=max_pending)
+    one = Batcher(batch_size, max_staleness, method, max_pending=max_pending)  # `add` each
     ref = ReferenceBatcher(batch_size, max_staleness, method, max_pending)
     current, i = 0, 0
     for advance, records, takes in messages:
@@ -446,14 +447,16 @@ def test_columns_match_one_result_at_a_time(method, batch_size, max_staleness, m
             )
             i += 1
         codes = b.add_columns(ResultColumns.from_results(rs), current)
-        assert [VERDICTS[c] for c in codes] == [ref.add(r, current) for r in rs]
+        want = [ref.add(r, current) for r in rs]
+        assert [VERDICTS[c] for c in codes] == want == [one.add(r, current) for r in rs]
         for _ in range(takes):
             want = ref.take(current)
-            assert b.ready(current) == (want is not None)
+            assert b.ready(current) == one.ready(current) == (want is not None)
             if want is not None:
-                assert b.take(current) == want
-        assert b.counts == ref.counts and b.timesteps == ref.timesteps
-        assert b.pending_results() == ref.pending
+                assert b.take(current) == one.take(current) == want
+        assert b.counts == one.counts == ref.counts
+        assert b.timesteps == one.timesteps == ref.timesteps
+        assert b.pending_results() == one.pending_results() == ref.pending
         assert list(b.pending_columns()) == ref.pending
     b.ready(current + 3)
     ref.advance(current + 3)
