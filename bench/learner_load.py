@@ -22,7 +22,7 @@ Reported per offered rate:
 to a temporary directory and put first on PYTHONPATH) point by point next to this checkout's, so
 the ratio comes from one run on the same noisy machine.
 
-    python bench/learner_load.py --baseline main
+    python bench/learner_load.py --baseline 73f5c78
     python bench/learner_load.py --configs ant400 --rates 20000,50000,100000 --seconds 8
 """
 
@@ -59,11 +59,17 @@ class Config:
 CONFIGS = {
     # Hopper-v5 with the paper's 64-64 gaussian-mlp: d = 5,318.
     "hopper40": Config("hopper40", "Hopper-v5", "64,64", 40, 5318, 11),
+    # The same d with N = 400: ≥ 100k records/s used needs 250 updates/s.
+    "hopper400": Config("hopper400", "Hopper-v5", "64,64", 400, 5318, 11),
     # Ant-v5 (105 observations with contact forces, 8 actions), 64-64: d = 11,984, N = 400 as in
     # the paper's Ant runs.
     "ant400": Config("ant400", "Ant-v5", "64,64", 400, 11984, 105),
 }
-DEFAULT_RATES = {"hopper40": "5000,20000,50000,100000", "ant400": "20000,50000,100000"}
+DEFAULT_RATES = {
+    "hopper40": "5000,20000,40000",
+    "hopper400": "50000,100000",
+    "ant400": "20000,50000,100000",
+}
 
 
 def free_port() -> int:
@@ -332,7 +338,7 @@ def main() -> None:
         run_client(p.parse_args(sys.argv[2:]))
         return
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--configs", default="hopper40,ant400", help=f"of {', '.join(CONFIGS)}")
+    p.add_argument("--configs", default=",".join(CONFIGS), help=f"of {', '.join(CONFIGS)}")
     p.add_argument("--rates", default="", help="offered records/s, comma separated")
     p.add_argument("--seconds", type=float, default=6.0, help="sending time per point")
     p.add_argument("--warmup", type=float, default=1.5, help="seconds not measured")
