@@ -54,16 +54,17 @@ class Config:
     batch_size: int
     d: int
     obs_dim: int
+    act_dim: int
 
 
 CONFIGS = {
     # Hopper-v5 with the paper's 64-64 gaussian-mlp: d = 5,318.
-    "hopper40": Config("hopper40", "Hopper-v5", "64,64", 40, 5318, 11),
+    "hopper40": Config("hopper40", "Hopper-v5", "64,64", 40, 5318, 11, 3),
     # The same d with N = 400: ≥ 100k records/s used needs 250 updates/s.
-    "hopper400": Config("hopper400", "Hopper-v5", "64,64", 400, 5318, 11),
+    "hopper400": Config("hopper400", "Hopper-v5", "64,64", 400, 5318, 11, 3),
     # Ant-v5 (105 observations with contact forces, 8 actions), 64-64: d = 11,984, N = 400 as in
     # the paper's Ant runs.
-    "ant400": Config("ant400", "Ant-v5", "64,64", 400, 11984, 105),
+    "ant400": Config("ant400", "Ant-v5", "64,64", 400, 11984, 105, 8),
 }
 DEFAULT_RATES = {
     "hopper40": "5000,20000,40000",
@@ -194,6 +195,98 @@ def run_client(a: argparse.Namespace) -> None:
         session.close()
 
 
+# ---------------------------------------------------------------------------------- CPU cost
+
+
+def run_cpu(a: argparse.Namespace) -> None:
+    """The learner's CPU time per record ingested and per update, in this process, no transport.
+
+    Per round: N valid records (messages of `per_message`, for the current update) are encoded
+    outside the timed parts, then ingested as the loop does (`ingest_results`), then one update
+    is made and θ encoded; the metrics row is approximated by `json.dumps` of step's fields.
+    """
+    from dfd.learner.options import LearnerOptions
+    from dfd.learner.service import Learner
+    from dfd.protocol.codec import encode_theta
+    from dfd.protocol.keys import Keys
+    from dfd.protocol.records import Result, encode_results
+
+    cfg = CONFIGS[a.config]
+    hidden = tuple(int(h) for h in cfg.hidden.split(","))
+    opts = LearnerOptions(
+        env=cfg.env, run_id="cpu", batch_size=cfg.batch_size, hidden=hidden, eval_episodes=0,
+        noise_size=a.noise_size,
+    ).validate()  # fmt: skip
+    learner = Learner.create(opts, cfg.obs_dim, cfg.act_dim, 1000)
+    assert learner.spec.num_params == cfg.d
+    key = Keys("cpu").results_for(learner.incarnation, "w0")
+    rng = np.random.default_rng(0)
+    n, m = cfg.batch_size, a.per_message
+    clock = time.process_time
+    t_ingest = t_step = t_encode = t_row = 0.0
+    records = 0
+    for i in range(a.rounds + a.rounds // 10):
+        offsets = rng.integers(0, a.noise_size - cfg.d, size=n, endpoint=True)
+        seeds = np.where(rng.random(n) < 0.5, offsets, -(offsets + 1)).tolist()
+        rewards = rng.normal(size=n).tolist()
+        rs = [Result(rw, sd, 1, learner.update) for rw, sd in zip(rewards, seeds, strict=True)]
+        payloads = [encode_results(rs[j : j + m]) for j in range(0, n, m)]
+        c0 = clock()
+        for p in payloads:
+            learner.ingest_results(key, p)
+        c1 = clock()
+        fields = learner.step()
+        c2 = clock()
+        encode_theta(learner.theta_message(1))
+        c3 = clock()
+        json.dumps(fields)
+        c4 = clock()
+        if i >= a.rounds // 10:  # the first tenth warms caches and the noise table's pages
+            t_ingest += c1 - c0
+            t_step += c2 - c1
+            t_encode += c3 - c2
+            t_row += c4 - c3
+            records += n
+    rounds = a.rounds
+    json.dump(
+        {
+            "record_us": 1e6 * t_ingest / records,
+            "step_ms": 1e3 * t_step / rounds,
+            "encode_ms": 1e3 * t_encode / rounds,
+            "row_ms": 1e3 * t_row / rounds,
+        },
+        sys.stdout,
+    )
+
+
+def cpu_table(a: argparse.Namespace, variants: list[tuple[str, Path | None]]) -> None:
+    print("| config | learner | ingest µs/record | step ms | θ encode ms | row ms | "
+          "one core: updates/s | one core: records/s |")  # fmt: skip
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+    for name in a.configs.split(","):
+        cfg = CONFIGS[name]
+        for tag, path in variants:
+            env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
+            if path is not None:
+                env["PYTHONPATH"] = str(path)
+            rounds = max(20, int(a.cpu_rounds * 40 / cfg.batch_size))
+            out = subprocess.run(
+                ["taskset", "-c", str(a.learner_cpu), sys.executable, __file__, "_cpu",
+                 "--config", name, "--rounds", str(rounds), "--per-message",
+                 str(a.per_message), "--noise-size", str(a.noise_size)],
+                env=env, check=True, capture_output=True, text=True,
+            ).stdout  # fmt: skip
+            r = json.loads(out)
+            per_update_ms = r["step_ms"] + r["encode_ms"] + r["row_ms"]
+            ups = 1e3 / (per_update_ms + cfg.batch_size * r["record_us"] / 1e3)
+            print(
+                f"| {name} | {tag} | {r['record_us']:.2f} | {r['step_ms']:.3f} | "
+                f"{r['encode_ms']:.3f} | {r['row_ms']:.3f} | {ups:,.0f} | "
+                f"{ups * cfg.batch_size:,.0f} |",
+                flush=True,
+            )
+
+
 # ---------------------------------------------------------------------------------- one point
 
 
@@ -278,11 +371,14 @@ def run_point(
 
         summary = json.loads(summary_path.read_text())
         counters = load_state(run_dir / "checkpoint.npz").counters
-    return analyse(cfg, rate, a, log, summary, counters, (cpu1 - cpu0) / (wall1 - wall0))
+    return analyse(cfg, rate, a, log, summary, counters, (cpu0, wall0, cpu1, wall1))
 
 
-def analyse(cfg, rate, a, log, summary, counters, cpu) -> dict:
+def analyse(cfg, rate, a, log, summary, counters, cpu_window) -> dict:
     n = cfg.batch_size
+    cpu0, wall0, cpu1, wall1 = cpu_window
+    in_window = [u for u, t in log["theta"] if wall0 <= t <= wall1]
+    cpu_updates = in_window[-1] - in_window[0] if len(in_window) > 1 else 0
     t0 = log["t0"]
     lo, hi = t0 + a.warmup, log["end"]
     send_t = np.array(log["send_t"])
@@ -319,7 +415,8 @@ def analyse(cfg, rate, a, log, summary, counters, cpu) -> dict:
         "used_s": updates_s * n,
         "p50_ms": float(np.percentile(lat, 50)) if lat.size else None,
         "p99_ms": float(np.percentile(lat, 99)) if lat.size else None,
-        "cpu": cpu,
+        "cpu": (cpu1 - cpu0) / (wall1 - wall0),
+        "cpu_ms_per_update": 1e3 * (cpu1 - cpu0) / cpu_updates if cpu_updates else None,
         "updates": summary["updates"] if summary else None,
     }
 
@@ -337,6 +434,13 @@ def main() -> None:
             p.add_argument(f"--{name}", type=typ, default=0)
         run_client(p.parse_args(sys.argv[2:]))
         return
+    if len(sys.argv) > 1 and sys.argv[1] == "_cpu":
+        p = argparse.ArgumentParser()
+        p.add_argument("--config")
+        for name in ("rounds", "per-message", "noise-size"):
+            p.add_argument(f"--{name}", type=int)
+        run_cpu(p.parse_args(sys.argv[2:]))
+        return
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--configs", default=",".join(CONFIGS), help=f"of {', '.join(CONFIGS)}")
     p.add_argument("--rates", default="", help="offered records/s, comma separated")
@@ -349,6 +453,10 @@ def main() -> None:
     p.add_argument("--client-cpu", type=int, default=1)
     p.add_argument("--baseline", default="", help="git revision to measure side by side")
     p.add_argument("--json", type=Path, help="also write the rows here")
+    p.add_argument(
+        "--cpu", action="store_true", help="only the CPU cost per record and per update"
+    )
+    p.add_argument("--cpu-rounds", type=int, default=1500, help="updates timed at N = 40")
     p.add_argument("--keep", action="store_true", help="keep the run dirs and logs")
     p.add_argument("--stop-timeout", type=float, default=30.0, help="for the learner's exit")
     p.add_argument("--py-spy", type=Path, help="profile the learner with py-spy into this dir")
@@ -361,6 +469,10 @@ def main() -> None:
         if a.baseline:
             variants.insert(0, (a.baseline, baseline_tree(a.baseline, tmp)))
         print(f"load before: {os.getloadavg()[0]:.2f}", flush=True)
+        if a.cpu:
+            cpu_table(a, variants)
+            print(f"load after: {os.getloadavg()[0]:.2f}", flush=True)
+            return
         for name in a.configs.split(","):
             cfg = CONFIGS[name]
             for rate in [int(float(r)) for r in (a.rates or DEFAULT_RATES[name]).split(",")]:
@@ -372,8 +484,8 @@ def main() -> None:
         print(f"load after: {os.getloadavg()[0]:.2f}", flush=True)
     print()
     print("| config | learner | offered rec/s | lost | updates/s | used rec/s | "
-          "p50 ms | p99 ms | learner CPU |")  # fmt: skip
-    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+          "p50 ms | p99 ms | learner CPU | CPU ms/update |")  # fmt: skip
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     for r in rows:
         if r["lost"] is None:
             lost = "? (killed with a backlog)"
@@ -382,7 +494,7 @@ def main() -> None:
         print(
             f"| {r['config']} | {r['learner']} | {r['rate']:,} | {lost} | "
             f"{r['updates_s']:.1f} | {r['used_s']:,.0f} | {fmt(r['p50_ms'], '.2f')} | "
-            f"{fmt(r['p99_ms'], '.2f')} | {r['cpu']:.2f} |"
+            f"{fmt(r['p99_ms'], '.2f')} | {r['cpu']:.2f} | {fmt(r['cpu_ms_per_update'], '.2f')} |"
         )
     if a.json:
         a.json.write_text(json.dumps(rows, indent=1) + "\n")

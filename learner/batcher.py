@@ -179,6 +179,8 @@ _ACCEPTED, _EVALUATION, _STALE, _FUTURE, _DISCARDED, _OVERFLOW = (
     )
 )
 
+assert _ACCEPTED == 0  # an all-zero verdict array means every result was accepted
+
 BUDGET_VERDICTS = frozenset(
     {Verdict.ACCEPTED, Verdict.STALE_DROPPED, Verdict.DISCARDED, Verdict.OVERFLOW_DROPPED}
 )
@@ -430,7 +432,20 @@ class Batcher:
         """
         self._advance(current_update)
         update_n = results.update_n
-        code = np.full(len(results), _ACCEPTED, np.int8)
+        n = len(results)
+        limit = self.max_staleness if self.method == "dfd" else 0
+        if (
+            n
+            and int(update_n.max()) <= current_update
+            and current_update - int(update_n.min()) <= limit
+            and not results.eval_n.any()
+        ):  # the common message: every result accepted (a few array reductions)
+            self._counts[Verdict.ACCEPTED] += n
+            self._timesteps[Verdict.ACCEPTED] += _exact_sum(results.length_n)
+            self._pending.push(results)
+            self._trim()
+            return np.zeros(n, np.int8)
+        code = np.full(n, _ACCEPTED, np.int8)
         staleness = current_update - update_n
         code[staleness > self.max_staleness] = _STALE
         if self.method != "dfd":
@@ -448,11 +463,14 @@ class Batcher:
             self._pending.push(
                 results if counts[_ACCEPTED] == len(results) else results.select(accepted)
             )
+        self._trim()
+        return code
+
+    def _trim(self) -> None:
         excess = len(self._pending) - self.max_pending
         if excess > 0:
             self._move(_exact_sum(self._pending.lengths(excess)), excess, Verdict.OVERFLOW_DROPPED)
             self._pending.drop(excess)
-        return code
 
     def ready(self, current_update: int | None = None) -> bool:
         """Whether `take(current_update)` would return a batch (default: the last update seen).

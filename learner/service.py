@@ -197,32 +197,34 @@ class Learner:
     def ingest_columns(self, results: ResultColumns, now: float = 0.0) -> int:
         """`ingest_result` for each record in order, on whole arrays; returns how many were taken
         in. Same verdicts, counters and pending results as one record at a time."""
-        n = len(results)
-        keep = np.ones(n, np.bool_)
-        if self.max_episode_steps is not None:
-            bad = results.length_n > self.max_episode_steps
+        if not len(results):
+            return 0
+        keep = None  # all kept; the masks are built only for a message with a bad record
+        length_n, seed_n = results.length_n, results.seed_n
+        if self.max_episode_steps is not None and int(length_n.max()) > self.max_episode_steps:
+            bad = length_n > self.max_episode_steps
+            first = int(length_n[bad][0])
+            self._reject("bad_length", f"length {first} > the env's limit", now, int(bad.sum()))
+            keep = ~bad
+        last = self.noise.size - self._num_params  # offsets in [0, last]; seed −o − 1 for −ε
+        if not (-last - 1 <= int(seed_n.min()) and int(seed_n.max()) <= last):
+            offset_n = np.where(seed_n >= 0, seed_n, np.invert(seed_n))  # ~s = −s − 1
+            bad = ~results.eval_n & ((offset_n < 0) | (offset_n > last))
+            if keep is not None:
+                bad &= keep
             if bad.any():
-                first = int(results.length_n[bad][0])
-                self._reject("bad_length", f"length {first} > the env's limit", now, int(bad.sum()))
-                keep &= ~bad
-        seed_n = results.seed_n
-        offset_n = np.where(seed_n >= 0, seed_n, np.invert(seed_n))  # ~s = −s − 1, no overflow
-        bad = (
-            keep
-            & ~results.eval_n
-            & ((offset_n < 0) | (offset_n > self.noise.size - self._num_params))
-        )
-        if bad.any():
-            first = int(seed_n[bad][0])
-            self._reject(
-                "bad_seed", f"seed {first} is outside the noise table", now, int(bad.sum())
-            )
-            keep &= ~bad
-        if not keep.all():
+                first = int(seed_n[bad][0])
+                self._reject(
+                    "bad_seed", f"seed {first} is outside the noise table", now, int(bad.sum())
+                )
+                keep = ~bad if keep is None else keep & ~bad
+        if keep is not None:
             results = results.select(keep)
         if not len(results):
             return 0
         code = self.batcher.add_columns(results, self.update)
+        if not code.any():  # all accepted
+            return len(results)
         counts = np.bincount(code, minlength=len(VERDICTS))
         future, stale = int(counts[_FUTURE]), int(counts[_STALE])
         if future:
