@@ -274,7 +274,7 @@ def estimate(
     data = getattr(noise, "data", None)
     table = None
     if isinstance(data, np.ndarray) and data.dtype == np.float32 and data.shape == (noise.size,):
-        table = np.lib.stride_tricks.sliding_window_view(data, d)  # row k is ε at offset k
+        table = data
     group_updates, group_of = np.unique(update_n, return_inverse=True)
     for k, u_k in enumerate(group_updates):
         nu = None if u_k == update else theta_u64 - _window_theta(window, int(u_k), d)
@@ -287,8 +287,9 @@ def estimate(
             if table is None:
                 for j, i in enumerate(idx):
                     eps[j] = noise.get(int(offset_n[i]), d)
-            else:  # the same rows, gathered in one call: offsets were checked above
-                eps[...] = table[offset_n[idx]]
+            else:  # the same rows, sliced straight from the table: offsets were checked above
+                for j, o in enumerate(offset_n[idx].tolist()):
+                    eps[j] = table[o : o + d]
             s = sign_n[idx]
             eps_sq = np.einsum("ij,ij->i", eps, eps)
             eps_nu = eps @ nu if nu is not None else np.zeros(idx.size)
