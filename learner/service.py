@@ -23,13 +23,10 @@ memory and every result counted (summary.json `rejected_by_reason`, the batcher'
    message arriving at a full inbox is dropped: its records are counted as `inbox_overflow`, other
    messages as `inbox_overflow_obs` / `inbox_overflow_status`. It fills only while the loop is
    held up (a stopped process), not from a high arrival rate.
-4. Checkpoints are written on a thread of their own (`_Checkpointer`), so no update waits for
-   the disk.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
 import os
@@ -660,45 +657,6 @@ def _with_run_id(opts: LearnerOptions, run_id: str) -> LearnerOptions:
     return dataclasses.replace(opts, run_id=run_id, run_dir=opts.resolved_run_dir)
 
 
-class _Checkpointer:
-    """Writes checkpoints on a thread of its own, so that updates never wait for the disk.
-
-    The loop hands over a snapshot (`Learner.to_state` copies every array it gathers; θ is
-    copied here) and goes on; writing and fsyncing a 3.5 MB state took 35-45 ms here, during
-    which the loop used to neither drain nor update. At most one write is in flight; a write
-    that failed raises at the next `start` or `wait`, as a failed synchronous save did.
-    """
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self._thread: threading.Thread | None = None
-        self._error: BaseException | None = None
-
-    @property
-    def busy(self) -> bool:
-        return self._thread is not None and self._thread.is_alive()
-
-    def start(self, state: LearnerState) -> None:
-        self.wait()
-        state = dataclasses.replace(state, theta=state.theta.copy())
-        self._thread = threading.Thread(target=self._write, args=(state,), name="checkpoint")
-        self._thread.start()
-
-    def _write(self, state: LearnerState) -> None:
-        try:
-            save_state(self.path, state)
-        except BaseException as exc:  # raised on the loop's thread by wait()
-            self._error = exc
-
-    def wait(self) -> None:
-        if self._thread is not None:
-            self._thread.join()
-            self._thread = None
-        if self._error is not None:
-            error, self._error = self._error, None
-            raise error
-
-
 def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> None:
     RESULTS, OBS, STATUS = kinds
     opts = learner.opts
@@ -706,7 +664,6 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
     metrics_path = run_dir / METRICS
     progress = _Progress(opts.progress, opts.total_timesteps)
     last_ckpt_update, last_ckpt_t = learner.update, time.monotonic()
-    checkpoints = _Checkpointer(run_dir / CHECKPOINT)
     last_theta_t = time.monotonic()
     pending_eval: tuple[int, float] | None = None
     with open(metrics_path, "a", buffering=1) as metrics:
@@ -737,9 +694,8 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
                 if (
                     learner.update - last_ckpt_update >= opts.checkpoint_every
                     and time.monotonic() - last_ckpt_t >= CHECKPOINT_MIN_INTERVAL_S
-                    and not checkpoints.busy
                 ):
-                    checkpoints.start(learner.to_state(wall))
+                    save_state(run_dir / CHECKPOINT, learner.to_state(wall))
                     last_ckpt_update, last_ckpt_t = learner.update, time.monotonic()
             if learner.budget_left <= 0:
                 stop.set("budget")
@@ -755,7 +711,6 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
                 )
                 + "\n"
             )
-        checkpoints.wait()
     save_state(run_dir / CHECKPOINT, learner.to_state(wall))
     summary = learner.summary(wall, stop.reason)
     write_summary(run_dir, summary)
