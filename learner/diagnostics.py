@@ -31,7 +31,7 @@ import numpy as np
 
 from dfd.learner.batcher import ThetaWindow
 from dfd.learner.estimators import Estimate
-from dfd.protocol.records import Result
+from dfd.protocol.records import Result, ResultColumns
 
 
 def _mean(x: np.ndarray) -> float | None:
@@ -42,9 +42,10 @@ def batch_diagnostics(
     batch: Sequence[Result], est: Estimate, window: ThetaWindow, update: int, sigma: float
 ) -> dict[str, float | bool | None]:
     """The diagnostics of one update's batch; `update` is the u the estimate was made at."""
-    reward_n = np.fromiter((r.reward for r in batch), np.float64, len(batch))
-    length_n = np.fromiter((r.length for r in batch), np.float64, len(batch))
-    stale_n = update - np.fromiter((r.update for r in batch), np.int64, len(batch))
+    columns = ResultColumns.from_results(batch)  # the batch itself when it is columns
+    reward_n = columns.reward_n
+    length_n = columns.length_n.astype(np.float64)
+    stale_n = update - columns.update_n
     cur = stale_n == 0
     used = cur if est.method != "dfd" else np.ones(len(batch), bool)
     corr = None

@@ -7,6 +7,22 @@ when the learner would otherwise stall), on the mean policy, and never counts in
 
 `Learner` is the loop's state and logic, without a clock source or a transport; `serve` wires it
 to the Zenoh transport, the run directory and the terminal.
+
+When results come faster than updates use them, the learner degrades by one rule, with bounded
+memory and every result counted (summary.json `rejected_by_reason`, the batcher's counters):
+
+1. Each pass of the loop takes everything in the inbox and ingests it, a message at a time on
+   arrays (`Learner.ingest_columns`), then makes every update whose batch is complete, publishing
+   θ after each one, then drains again. Ingest costs a few µs per message plus well under a µs
+   per record, so updates run at the estimator's pace whatever the arrival rate.
+2. The batcher keeps at most `max_pending` results (64 batches); beyond that the oldest pending
+   ones are dropped as `overflow_dropped` (their timesteps count in the budget, like any result
+   not used). Batches are taken in arrival order from what is kept; results whose θ left the
+   window meanwhile are `stale_dropped`.
+3. The inbox between Zenoh's threads and the loop holds at most 200,000 messages and 64 MiB; a
+   message arriving at a full inbox is dropped: its records are counted as `inbox_overflow`, other
+   messages as `inbox_overflow_obs` / `inbox_overflow_status`. It fills only while the loop is
+   held up (a stopped process), not from a high arrival rate.
 """
 
 from __future__ import annotations
@@ -26,7 +42,14 @@ from pathlib import Path
 
 import numpy as np
 
-from dfd.learner.batcher import Batcher, EvalTracker, ThetaWindow, Verdict, auto_batch_size
+from dfd.learner.batcher import (
+    VERDICTS,
+    Batcher,
+    EvalTracker,
+    ThetaWindow,
+    Verdict,
+    auto_batch_size,
+)
 from dfd.learner.diagnostics import batch_diagnostics
 from dfd.learner.estimators import estimate
 from dfd.learner.optim import make_optimizer
@@ -38,7 +61,7 @@ from dfd.protocol.keys import Keys, parse_results_key_worker
 from dfd.protocol.noise import NoiseTable
 from dfd.protocol.normalizer import RunningStat, decode_obs_delta
 from dfd.protocol.policy import PolicySpec
-from dfd.protocol.records import Result, decode_results, split_seed
+from dfd.protocol.records import Result, ResultColumns, decode_result_columns, split_seed
 from dfd.protocol.runconfig import RunConfig, encode_run_config
 from dfd.protocol.status import WorkerStatus, decode_status
 
@@ -54,6 +77,11 @@ THETA_REPEAT_S = 2.0
 STATUS_FRESH_S = 10.0
 """A worker's status counts in the metrics for this long (workers report every 2 s): a worker that
 left stops weighing on ``worker_busy_fraction``."""
+MAX_RESULT_KEYS = 100_000
+"""Parsed result keys remembered (one per worker process and learner incarnation)."""
+_FUTURE = VERDICTS.index(Verdict.FUTURE_REJECTED)
+_STALE = VERDICTS.index(Verdict.STALE_DROPPED)
+_EVALUATION = VERDICTS.index(Verdict.EVALUATION)
 MAX_TRACKED_WORKERS = 10_000
 """Workers whose last status is kept; statuses from more are dropped (``status_overflow``)."""
 """With no update for this long, θ_u is broadcast again. A worker that was not connected when θ_u
@@ -70,10 +98,11 @@ class _RateLimitedLog:
         self._seen: Counter[str] = Counter()
         self._last: dict[str, float] = {}
 
-    def warn(self, reason: str, msg: str, now: float) -> None:
-        self._seen[reason] += 1
+    def warn(self, reason: str, msg: str, now: float, count: int = 1) -> None:
+        before = self._seen[reason]
+        self._seen[reason] += count
         n = self._seen[reason]
-        if n <= self.first or now - self._last.get(reason, 0.0) >= self.every:
+        if before < self.first or now - self._last.get(reason, 0.0) >= self.every:
             self._last[reason] = now
             log.warning("rejected (%s, %d so far): %s", reason, n, msg)
 
@@ -113,6 +142,8 @@ class Learner:
         self.worker_status: dict[str, tuple[float, WorkerStatus]] = {}  # key: (when, last)
         self.results_by_worker: Counter[str] = Counter()
         self._rlog = _RateLimitedLog()
+        self._num_params = self.spec.num_params
+        self._result_keys: dict[str, tuple[int, str | None]] = {}
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -140,11 +171,16 @@ class Learner:
         return self.opts.total_timesteps - self.batcher.budget_timesteps
 
     def ingest_results(self, key: str, payload: bytes, now: float = 0.0) -> None:
-        try:
-            incarnation, worker = parse_results_key_worker(key)
-        except ProtocolError as exc:
-            self._reject("bad_key", str(exc), now)
-            return
+        parsed = self._result_keys.get(key)
+        if parsed is None:
+            try:
+                parsed = parse_results_key_worker(key)
+            except ProtocolError as exc:
+                self._reject("bad_key", str(exc), now)
+                return
+            if len(self._result_keys) < MAX_RESULT_KEYS:
+                self._result_keys[key] = parsed
+        incarnation, worker = parsed
         if incarnation != self.incarnation:
             self._reject(
                 "other_incarnation",
@@ -153,16 +189,57 @@ class Learner:
             )
             return
         try:
-            results = decode_results(payload)
+            results = decode_result_columns(payload)
         except ProtocolError as exc:
             self._reject("malformed", str(exc), now)
             return
-        accepted = 0
-        for r in results:
-            accepted += self.ingest_result(r, now)
+        accepted = self.ingest_columns(results, now)
         if worker is not None and accepted:
             if worker in self.results_by_worker or len(self.results_by_worker) < 10_000:
                 self.results_by_worker[worker] += accepted
+
+    def ingest_columns(self, results: ResultColumns, now: float = 0.0) -> int:
+        """`ingest_result` for each record in order, on whole arrays; returns how many were taken
+        in. Same verdicts, counters and pending results as one record at a time."""
+        if not len(results):
+            return 0
+        keep = None  # all kept; the masks are built only for a message with a bad record
+        length_n, seed_n = results.length_n, results.seed_n
+        if self.max_episode_steps is not None and int(length_n.max()) > self.max_episode_steps:
+            bad = length_n > self.max_episode_steps
+            first = int(length_n[bad][0])
+            self._reject("bad_length", f"length {first} > the env's limit", now, int(bad.sum()))
+            keep = ~bad
+        last = self.noise.size - self._num_params  # offsets in [0, last]; seed −o − 1 for −ε
+        if not (-last - 1 <= int(seed_n.min()) and int(seed_n.max()) <= last):
+            offset_n = np.where(seed_n >= 0, seed_n, np.invert(seed_n))  # ~s = −s − 1
+            bad = ~results.eval_n & ((offset_n < 0) | (offset_n > last))
+            if keep is not None:
+                bad &= keep
+            if bad.any():
+                first = int(seed_n[bad][0])
+                self._reject(
+                    "bad_seed", f"seed {first} is outside the noise table", now, int(bad.sum())
+                )
+                keep = ~bad if keep is None else keep & ~bad
+        if keep is not None:
+            results = results.select(keep)
+        if not len(results):
+            return 0
+        code = self.batcher.add_columns(results, self.update)
+        if not code.any():  # all accepted
+            return len(results)
+        counts = np.bincount(code, minlength=len(VERDICTS))
+        future, stale = int(counts[_FUTURE]), int(counts[_STALE])
+        if future:
+            first = int(results.update_n[code == _FUTURE][0])
+            self._reject("future_update", f"update {first} > current {self.update}", now, future)
+        if stale:
+            self.rejected["too_stale"] += stale
+        if counts[_EVALUATION]:
+            for i in np.flatnonzero(code == _EVALUATION).tolist():
+                self.evals.add(results[i])
+        return len(results) - future - stale
 
     def ingest_result(self, r: Result, now: float = 0.0) -> int:
         """Validate one record and hand it to the batcher; 1 if it was taken in, else 0."""
@@ -244,9 +321,9 @@ class Learner:
             for key, (_, s) in self.worker_status.items()
         }
 
-    def _reject(self, reason: str, msg: str, now: float) -> None:
-        self.rejected[reason] += 1
-        self._rlog.warn(reason, msg, now)
+    def _reject(self, reason: str, msg: str, now: float, count: int = 1) -> None:
+        self.rejected[reason] += count
+        self._rlog.warn(reason, msg, now, count)
 
     # ------------------------------------------------------------------ the update
     def ready(self) -> bool:
@@ -265,6 +342,8 @@ class Learner:
             sigma=self.opts.sigma,
             reference=self.opts.resolved_reference,
         )
+        # Before θ_{u+1} enters the window, which evicts the θ of results max_staleness old.
+        diagnostics = batch_diagnostics(batch, est, self.window, self.update, self.opts.sigma)
         delta = self.optimizer.step(est.grad)
         self.theta = (self.theta.astype(np.float64) + delta).astype(np.float32)
         self.update += 1
@@ -278,10 +357,7 @@ class Learner:
         for u in [u for u in self.update_timesteps if u < self.update - 10_000]:
             del self.update_timesteps[u]
         self.last_estimate = est
-        return {
-            "batch_size": len(batch),
-            **batch_diagnostics(batch, est, self.window, self.update - 1, self.opts.sigma),
-        }
+        return {"batch_size": len(batch), **diagnostics}
 
     def eval_quota(self, workers: int) -> int:
         o = self.opts
@@ -386,7 +462,7 @@ class Learner:
             obs_m2=np.asarray(self.obs_stat.m2, np.float64),
             rng_state=json.dumps(self.rng.bit_generator.state),
             counters=self._counters(),
-            pending=list(self.batcher.pending_results()),
+            pending=self.batcher.pending_columns(),
             config=json.dumps(
                 {
                     "eval_history": self.eval_history[-2000:],
@@ -623,9 +699,8 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
                     learner.ingest_obs(m.payload, now)
                 else:
                     learner.ingest_status(m.key, m.payload, now)
-            learner.rejected["inbox_overflow"] = transport.inbox.overflow
-            if learner.rejected["inbox_overflow"] == 0:
-                del learner.rejected["inbox_overflow"]
+            for reason, n in transport.inbox.dropped().items():
+                learner.rejected[reason] = n
             for u, mean, _n in learner.completed_evals():
                 pending_eval = (u, mean)
             while learner.ready() and learner.budget_left > 0:
