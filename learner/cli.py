@@ -84,6 +84,7 @@ def serve(
     noise_seed: Annotated[int, _opt("noise_seed")] = _D.noise_seed,
     checkpoint_every: Annotated[int, _opt("checkpoint_every")] = _D.checkpoint_every,
     obs_clip: Annotated[float, _opt("obs_clip")] = _D.obs_clip,
+    keyframe_every: Annotated[int, _opt("keyframe_every")] = _D.keyframe_every,
     progress: Annotated[str, _opt("progress")] = _D.progress,
     config: Annotated[
         Path | None,

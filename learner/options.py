@@ -95,6 +95,8 @@ class LearnerOptions:
     """Write the checkpoint every this many updates, at most every 2 s (and at exit)."""
     obs_clip: float = 5.0
     """Standardized observations are clipped to ±this."""
+    keyframe_every: int = 500
+    """θ goes out in full every this many updates, as sign deltas between (1: always in full)."""
     progress: str = "auto"
     """Progress display: auto (a bar on a terminal), bar, or log (plain lines)."""
     started_at: float = field(default_factory=time.time, compare=False)
@@ -201,6 +203,7 @@ class LearnerOptions:
             self.checkpoint_every >= 1,
             f"--checkpoint-every must be >= 1, got {self.checkpoint_every}",
         )
+        need(self.keyframe_every >= 1, f"--keyframe-every must be >= 1, got {self.keyframe_every}")
         need(self.noise_size >= 1024, f"--noise-size must be >= 1024, got {self.noise_size}")
         need(self.obs_clip > 0, f"--obs-clip must be > 0, got {self.obs_clip}")
         need(all(h >= 1 for h in self.hidden), f"--hidden sizes must be >= 1, got {self.hidden}")

@@ -33,6 +33,7 @@ from dfd.learner.optim import make_optimizer
 from dfd.learner.options import LearnerOptions
 from dfd.learner.state import LearnerState, StateError, load_state, save_state
 from dfd.protocol.codec import ThetaMessage, encode_theta
+from dfd.protocol.delta import DEFAULT_CHUNK, ThetaDelta, apply_delta, encode_delta, quantize_delta
 from dfd.protocol.errors import ProtocolError
 from dfd.protocol.keys import Keys, parse_results_key_worker
 from dfd.protocol.noise import NoiseTable
@@ -56,10 +57,10 @@ STATUS_FRESH_S = 10.0
 left stops weighing on ``worker_busy_fraction``."""
 MAX_TRACKED_WORKERS = 10_000
 """Workers whose last status is kept; statuses from more are dropped (``status_overflow``)."""
-"""With no update for this long, θ_u is broadcast again. A worker that was not connected when θ_u
-went out (it reconnected to a restarted learner, or its link was down) would otherwise keep
-working for a θ no learner uses, and a learner waiting for results of θ_u would wait forever.
-θ traffic stays at most what one update per THETA_REPEAT_S would cost."""
+"""With no update for this long, θ_u's keyframe is broadcast again. A worker that was not connected
+when θ_u went out (it reconnected to a restarted learner, or its link was down) would otherwise
+keep working for a θ no learner uses, and a learner waiting for results of θ_u would wait forever.
+θ traffic stays at most what one keyframe per THETA_REPEAT_S would cost."""
 
 
 class _RateLimitedLog:
@@ -98,6 +99,12 @@ class Learner:
     def __post_init__(self) -> None:
         o = self.opts
         self.optimizer = make_optimizer(o.optimizer, self.spec.num_params, o.lr)
+        # The optimizer's θ. Between keyframes `theta` (what workers evaluate, what results are
+        # paired with) follows it by sign deltas, the remainder carried to the next delta.
+        self.theta_target = self.theta
+        self._delta: tuple[int, np.ndarray, np.ndarray] | None = (
+            None  # (base update, scales, signs)
+        )
         self.window = ThetaWindow(o.max_staleness)
         self.window.push(self.update, self.theta)
         self.batcher = Batcher(o.initial_batch_size, o.max_staleness, o.method)
@@ -265,8 +272,15 @@ class Learner:
             sigma=self.opts.sigma,
             reference=self.opts.reference,
         )
-        delta = self.optimizer.step(est.grad)
-        self.theta = (self.theta.astype(np.float64) + delta).astype(np.float32)
+        step = self.optimizer.step(est.grad)
+        target = (self.theta_target.astype(np.float64) + step).astype(np.float32)
+        if self.opts.keyframe_every > 1:
+            scales, signs = quantize_delta(target, self.theta, DEFAULT_CHUNK)
+            self._delta = (self.update, scales, signs)
+            self.theta = apply_delta(self.theta, scales, signs, DEFAULT_CHUNK)
+        else:
+            self.theta = target
+        self.theta_target = target
         self.update += 1
         self.window.push(self.update, self.theta)
         if self.obs_stat.count > 1:
@@ -281,6 +295,9 @@ class Learner:
         return {
             "batch_size": len(batch),
             **batch_diagnostics(batch, est, self.window, self.update - 1, self.opts.sigma),
+            "theta_lag_rms": float(
+                np.sqrt(np.mean(np.square(target - self.theta, dtype=np.float64)))
+            ),
         }
 
     def eval_quota(self, workers: int) -> int:
@@ -300,6 +317,36 @@ class Learner:
             obs_clip=self.opts.obs_clip,
             eval_quota=self.eval_quota(workers),
         )
+
+    def theta_wire(self, workers: int) -> tuple[bytes, ThetaMessage | bytes]:
+        """(what to publish for θ_u, θ_u's keyframe or its bytes): the delta the last update
+        made, unless u
+        is a keyframe update (every ``keyframe_every``) or there is no delta to θ_u (the first θ
+        of this incarnation); then the keyframe's own bytes."""
+        keyframe = self.theta_message(workers)
+        delta = self._delta
+        if (
+            delta is not None
+            and delta[0] + 1 == self.update
+            and self.update % self.opts.keyframe_every != 0
+        ):
+            base, scales, signs = delta
+            wire = ThetaDelta(
+                incarnation=self.incarnation,
+                base_update=base,
+                num_params=self.spec.num_params,
+                chunk=DEFAULT_CHUNK,
+                scales=scales,
+                signs=signs,
+                obs_mean=keyframe.obs_mean,
+                obs_std=keyframe.obs_std,
+                obs_clip=keyframe.obs_clip,
+                digest=keyframe.digest,
+                eval_quota=keyframe.eval_quota,
+            )
+            return encode_delta(wire), keyframe
+        data = encode_theta(keyframe)
+        return data, data
 
     def completed_evals(self) -> list[tuple[int, float, int]]:
         """Evaluations that are complete now: (update, mean return, episodes)."""
@@ -395,6 +442,7 @@ class Learner:
                 }
             ),
             wall_s=wall_s,
+            theta_target=None if self.theta_target is self.theta else self.theta_target,
         )
 
     def _counters(self) -> dict[str, int]:
@@ -429,6 +477,8 @@ class Learner:
             rng=rng,
         )
         self.optimizer.load_state_dict(state.optimizer_state)
+        if state.theta_target is not None:
+            self.theta_target = state.theta_target.copy()
         self.window = ThetaWindow(opts.max_staleness)
         for u, th in zip(state.window_updates.tolist(), state.window_thetas, strict=True):
             self.window.push(int(u), th.copy())
@@ -570,7 +620,8 @@ def serve(opts: LearnerOptions, *, stop: threading.Event | None = None) -> int:
             multicast=opts.multicast,
         ) as transport:
             transport.set_config(encode_run_config(learner.run_config))
-            transport.publish_theta(encode_theta(learner.theta_message(transport.worker_count)))
+            keyframe = encode_theta(learner.theta_message(transport.worker_count))
+            transport.publish_theta(keyframe, keyframe)
             log.info(
                 "run %s: %s on %s, d=%d, listening on %s",
                 keys.run_id,
@@ -631,7 +682,7 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
             while learner.ready() and learner.budget_left > 0:
                 fields = learner.step()
                 workers = transport.worker_count
-                transport.publish_theta(encode_theta(learner.theta_message(workers)))
+                transport.publish_theta(*learner.theta_wire(workers))
                 last_theta_t = time.monotonic()
                 wall = learner.wall_s_before + time.monotonic() - t0
                 row = learner.metrics_row(fields, wall, pending_eval, workers, time.monotonic())
@@ -647,7 +698,8 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
             if learner.budget_left <= 0:
                 stop.set("budget")
             elif time.monotonic() - last_theta_t >= THETA_REPEAT_S:
-                transport.publish_theta(encode_theta(learner.theta_message(transport.worker_count)))
+                keyframe = encode_theta(learner.theta_message(transport.worker_count))
+                transport.publish_theta(keyframe, keyframe)
                 last_theta_t = time.monotonic()
         wall = learner.wall_s_before + time.monotonic() - t0
         progress.close()

@@ -46,6 +46,7 @@ _FIXED_ARRAYS = {
     "pending_length": (np.int64, 1),
     "pending_update": (np.int64, 1),
 }
+_OPTIONAL_ARRAYS = {"theta_target": (np.float32, 1)}
 _META_KEYS = {
     "format",
     "version",
@@ -97,6 +98,9 @@ class LearnerState:
     """JSON text: the run configuration and whatever else the service keeps."""
     wall_s: float = 0.0
     """Wall-clock seconds the run has trained so far."""
+    theta_target: np.ndarray | None = None
+    """float32 (d,): the optimizer's θ, which ``theta`` (the θ adopted from sign deltas, the one
+    workers evaluate) follows; None when they are the same."""
 
 
 def restore_rng(state: str | dict[str, Any]) -> np.random.Generator:
@@ -202,6 +206,8 @@ def _to_arrays(state: LearnerState) -> dict[str, np.ndarray]:
         pending_length=np.array([r.length for r in p], dtype=np.int64),
         pending_update=np.array([r.update for r in p], dtype=np.int64),
     )
+    if state.theta_target is not None:
+        arrays["theta_target"] = state.theta_target
     return arrays
 
 
@@ -221,11 +227,13 @@ def _from_arrays(arrays: dict[str, np.ndarray]) -> LearnerState:
         raise StateError(f"unsupported checkpoint version {meta.get('version')!r}")
     if set(meta) != _META_KEYS:
         raise StateError(f"meta has keys {sorted(meta)}, expected {sorted(_META_KEYS)}")
-    for name in set(arrays) - set(_FIXED_ARRAYS):
+    for name in set(arrays) - set(_FIXED_ARRAYS) - set(_OPTIONAL_ARRAYS):
         if not name.startswith(_OPT_PREFIX):
             raise StateError(f"unexpected entry {name!r}")
-    for name, spec in _FIXED_ARRAYS.items():
+    for name, spec in (*_FIXED_ARRAYS.items(), *_OPTIONAL_ARRAYS.items()):
         if name not in arrays:
+            if name in _OPTIONAL_ARRAYS:
+                continue
             raise StateError(f"missing entry {name!r}")
         if spec is not None:
             dtype, ndim = spec
@@ -286,6 +294,7 @@ def _from_arrays(arrays: dict[str, np.ndarray]) -> LearnerState:
         pending=pending,
         config=meta["config"],
         wall_s=meta["wall_s"],
+        theta_target=arrays.get("theta_target"),
     )
     _check_state(state)
     return state
@@ -313,6 +322,15 @@ def _check_state(s: LearnerState) -> None:
         "theta must be a float32 vector",
     )
     d = s.theta.shape[0]
+    need(
+        s.theta_target is None
+        or (
+            isinstance(s.theta_target, np.ndarray)
+            and s.theta_target.dtype == np.float32
+            and s.theta_target.shape == (d,)
+        ),
+        "theta_target must be a float32 vector of θ's dimension",
+    )
     need(isinstance(s.optimizer_name, str), "optimizer_name must be a str")
     need(isinstance(s.optimizer_state, dict), "optimizer_state must be a dict")
     for key, value in s.optimizer_state.items():

@@ -9,7 +9,8 @@ inbox is full (the learner is far behind), new messages are dropped and counted,
 slower than the θ messages) misses θ messages instead of holding the learner's put. With BLOCK,
 one SIGSTOPped worker (d = 67k, 8 updates/s) filled its socket buffers in ~3 s and then stalled
 every update of the run for 5 s, until Zenoh closed that worker's transport. A worker only ever
-uses the newest θ, and the loop sends θ_u again after 2 s without an update.
+uses the newest θ, and the loop sends θ_u again after 2 s without an update; a worker that
+misses a delta asks the ``latest_theta`` queryable for a keyframe.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from pathlib import Path
 
 import zenoh
 
+from dfd.protocol.codec import ThetaMessage, encode_theta
 from dfd.protocol.keys import Keys
 from dfd.protocol.zenoh_config import build_config
 
@@ -79,7 +81,7 @@ class LearnerTransport:
         self.keys = keys
         self.inbox = inbox
         self._config_bytes = b""
-        self._theta_bytes = b""
+        self._keyframe: ThetaMessage | bytes | None = None  # θ_u's keyframe, encoded on demand
         self._workers: set[str] = set()
         self._lock = threading.Lock()
         block = zenoh.CongestionControl.BLOCK
@@ -113,8 +115,13 @@ class LearnerTransport:
             query.reply(self.keys.config, self._config_bytes)
 
     def _on_theta_query(self, query: zenoh.Query) -> None:
-        if self._theta_bytes:
-            query.reply(self.keys.latest_theta, self._theta_bytes)
+        with self._lock:
+            keyframe = self._keyframe
+            if isinstance(keyframe, ThetaMessage):
+                # encoded once per θ asked for, not once per update (most are sent as deltas)
+                keyframe = self._keyframe = encode_theta(keyframe)
+        if keyframe is not None:
+            query.reply(self.keys.latest_theta, keyframe)
 
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -133,8 +140,11 @@ class LearnerTransport:
     def set_config(self, payload: bytes) -> None:
         self._config_bytes = payload
 
-    def publish_theta(self, payload: bytes) -> None:
-        self._theta_bytes = payload
+    def publish_theta(self, payload: bytes, keyframe: ThetaMessage | bytes) -> None:
+        """Put ``payload`` (θ_u's keyframe or delta) on the θ key; ``keyframe`` (a message, or
+        its encoding when ``payload`` is that) is what the ``latest_theta`` queryable answers."""
+        with self._lock:
+            self._keyframe = keyframe
         self._theta_pub.put(payload)
 
     def publish_control(self, payload: bytes) -> None:

@@ -1,4 +1,4 @@
-"""The θ broadcast: what the learner transmits to workers at every update (paper Algorithm 1).
+"""The θ keyframe: θ_u in full, as the learner transmits it to workers (paper Algorithm 1).
 
 "Transmit θ_u, u to workers": the message carries θ_u itself plus what a worker needs to act on it:
 the observation normalization in force (mean, std, clip; paper appendix A.2 standardizes and clips
@@ -6,22 +6,30 @@ observations to [-5, 5]), and how many evaluation episodes of θ_u itself each w
 run (``eval_quota``, usually 0). ``incarnation`` identifies the learner process, so a result is
 paired with a θ by ``(incarnation, update)`` and never with the θ of a resumed learner.
 
+Between keyframes the learner sends deltas (:mod:`.delta`); a keyframe goes out every few hundred
+updates, answers the ``latest_theta`` query, and is the first θ of every learner incarnation.
+
 Wire form, a msgpack array::
 
-    [1, incarnation, update, eval_quota, obs_clip, d, obs_dim, payload]
+    [2, incarnation, update, eval_quota, obs_clip, d, obs_dim, payload, digest]
 
 where ``payload`` is zlib over the byte-shuffled little-endian float32 vector
 ``theta ‖ obs_mean ‖ obs_std``: the 4 byte planes (all first bytes, then all second bytes, ...)
 one after the other, which groups the slowly varying sign/exponent bytes so zlib can squeeze them.
 The encoding is lossless: a worker decodes bit for bit the float32 θ_u the learner pairs results
-with. Decoding is strict (only :class:`ProtocolError`): declared sizes are bounded, decompression
-stops at the declared ``4 (d + 2 obs_dim)`` bytes, and every array must be finite with std > 0.
+with. ``digest`` is :func:`theta_digest` of what the message carries (BLAKE2b-64 of the
+little-endian float32 ``theta ‖ obs_mean ‖ obs_std``), the same digest a delta carries for the θ it
+produces. Decoding is strict (only :class:`ProtocolError`): declared sizes are bounded,
+decompression stops at the declared ``4 (d + 2 obs_dim)`` bytes, every array must be finite with
+std > 0, and the digest must match.
 """
 
 from __future__ import annotations
 
+import hashlib
 import zlib
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import msgpack
@@ -42,14 +50,18 @@ __all__ = [
     "MAX_OBS_DIM",
     "MAX_PARAMS",
     "MAX_THETA_BYTES",
+    "THETA_DIGEST_BYTES",
     "THETA_FORMAT",
     "ThetaMessage",
     "decode_theta",
     "encode_theta",
+    "theta_digest",
+    "validate_obs_stats",
 ]
 
-THETA_FORMAT = 1
-"""Version tag, the first element of every θ message."""
+THETA_FORMAT = 2
+"""Version tag, the first element of every θ keyframe (1 was the same array without the digest)."""
+THETA_DIGEST_BYTES = 8
 MAX_EVAL_QUOTA = 2**16
 
 
@@ -62,6 +74,14 @@ MAX_THETA_BYTES = _zlib_bound(4 * (MAX_PARAMS + 2 * MAX_OBS_DIM)) + 1024
 """Largest accepted message: the biggest θ and observation arrays, incompressible, plus header."""
 
 _LE_F32 = np.dtype("<f4")
+
+
+def theta_digest(theta: np.ndarray, obs_mean: np.ndarray, obs_std: np.ndarray) -> bytes:
+    """BLAKE2b-64 of the little-endian float32 bytes of ``theta ‖ obs_mean ‖ obs_std``."""
+    h = hashlib.blake2b(digest_size=THETA_DIGEST_BYTES)
+    for arr in (theta, obs_mean, obs_std):
+        h.update(np.ascontiguousarray(arr, dtype=_LE_F32).data)
+    return h.digest()
 
 
 def _float32_vector(value: Any, what: str, max_len: int, *, strict_dtype: bool) -> np.ndarray:
@@ -86,6 +106,20 @@ def _float32_vector(value: Any, what: str, max_len: int, *, strict_dtype: bool) 
     if not np.isfinite(arr).all():
         raise ProtocolError(f"{what} has non-finite entries (NaN or inf)")
     return arr
+
+
+def validate_obs_stats(obs_mean: Any, obs_std: Any) -> tuple[np.ndarray, np.ndarray]:
+    """float32 (mean, std) of one length, finite, std > 0; anything else raises ProtocolError."""
+    mean = _float32_vector(obs_mean, "obs_mean", MAX_OBS_DIM, strict_dtype=False)
+    std = _float32_vector(obs_std, "obs_std", MAX_OBS_DIM, strict_dtype=False)
+    if mean.shape != std.shape:
+        raise ProtocolError(
+            f"obs_mean and obs_std must have the same length, got {mean.shape[0]} and "
+            f"{std.shape[0]}"
+        )
+    if not (std > 0).all():
+        raise ProtocolError("obs_std must be > 0 everywhere")
+    return mean, std
 
 
 @dataclass(frozen=True, eq=False)
@@ -114,21 +148,18 @@ class ThetaMessage:
         set_(self, "eval_quota", require_int(self.eval_quota, "eval_quota", 0, MAX_EVAL_QUOTA))
         set_(self, "obs_clip", require_float(self.obs_clip, "obs_clip", positive=True))
         set_(self, "theta", _float32_vector(self.theta, "theta", MAX_PARAMS, strict_dtype=True))
-        mean = _float32_vector(self.obs_mean, "obs_mean", MAX_OBS_DIM, strict_dtype=False)
-        std = _float32_vector(self.obs_std, "obs_std", MAX_OBS_DIM, strict_dtype=False)
-        if mean.shape != std.shape:
-            raise ProtocolError(
-                f"obs_mean and obs_std must have the same length, got {mean.shape[0]} and "
-                f"{std.shape[0]}"
-            )
-        if not (std > 0).all():
-            raise ProtocolError("obs_std must be > 0 everywhere")
+        mean, std = validate_obs_stats(self.obs_mean, self.obs_std)
         set_(self, "obs_mean", mean)
         set_(self, "obs_std", std)
 
     @property
     def num_params(self) -> int:
         return int(self.theta.shape[0])
+
+    @cached_property
+    def digest(self) -> bytes:
+        """:func:`theta_digest` of this θ and observation statistics."""
+        return theta_digest(self.theta, self.obs_mean, self.obs_std)
 
     @property
     def obs_dim(self) -> int:
@@ -144,7 +175,8 @@ def encode_theta(msg: ThetaMessage, level: int = 1) -> bytes:
     planes = flat.view(np.uint8).reshape(-1, 4).T.copy()  # (4, n): byte j of every float
     payload = zlib.compress(planes, level)
     header = [THETA_FORMAT, msg.incarnation, msg.update, msg.eval_quota, msg.obs_clip]
-    return msgpack.packb([*header, msg.num_params, msg.obs_dim, payload], use_bin_type=True)
+    fields = [*header, msg.num_params, msg.obs_dim, payload, msg.digest]
+    return msgpack.packb(fields, use_bin_type=True)
 
 
 def _inflate(payload: bytes, expected: int) -> bytes:
@@ -177,14 +209,20 @@ def decode_theta(data: bytes, max_bytes: int = MAX_THETA_BYTES) -> ThetaMessage:
     obj = unpack_strict(
         buf, "θ message", max_array_len=16, max_bin_len=len(buf), max_str_len=len(buf)
     )
-    if type(obj) is not list or len(obj) != 8:
+    if type(obj) is list and obj and obj[0] != THETA_FORMAT and type(obj[0]) is int:
+        raise ProtocolError(
+            f"θ message: format {obj[0]!r} is not supported (this build reads {THETA_FORMAT})"
+        )
+    if type(obj) is not list or len(obj) != 9:
         got = f"an array of {len(obj)}" if type(obj) is list else type(obj).__name__
-        raise ProtocolError(f"θ message: expected an array of 8 fields, got {got}")
-    version, incarnation, update, eval_quota, obs_clip, d, obs_dim, payload = obj
+        raise ProtocolError(f"θ message: expected an array of 9 fields, got {got}")
+    version, incarnation, update, eval_quota, obs_clip, d, obs_dim, payload, digest = obj
     if type(version) is not int or version != THETA_FORMAT:
         raise ProtocolError(
             f"θ message: format {version!r} is not supported (this build reads {THETA_FORMAT})"
         )
+    if type(digest) is not bytes or len(digest) != THETA_DIGEST_BYTES:
+        raise ProtocolError(f"θ message: digest must be {THETA_DIGEST_BYTES} bytes of bin")
     for name, value in (("incarnation", incarnation), ("update", update), ("d", d)):
         if type(value) is not int:
             raise ProtocolError(f"θ message: {name} must be an int, got {type(value).__name__}")
@@ -198,7 +236,7 @@ def decode_theta(data: bytes, max_bytes: int = MAX_THETA_BYTES) -> ThetaMessage:
     flat = flat.astype(np.float32, copy=False)
     flat.flags.writeable = False
     try:
-        return ThetaMessage(
+        msg = ThetaMessage(
             incarnation=incarnation,
             update=update,
             theta=flat[:d],
@@ -209,3 +247,8 @@ def decode_theta(data: bytes, max_bytes: int = MAX_THETA_BYTES) -> ThetaMessage:
         )
     except ProtocolError as e:
         raise ProtocolError(f"θ message: {e}") from None
+    if msg.digest != digest:
+        raise ProtocolError(
+            f"θ message: digest {digest.hex()} does not match the θ it carries ({msg.digest.hex()})"
+        )
+    return msg

@@ -1,8 +1,12 @@
 """The worker's Zenoh session: fetch the run config and θ, put results, stats and status.
 
 Workers run in client mode (peers would form a full mesh through gossip). The θ subscription is a
-callback that only keeps the newest payload (older θ are worthless to a worker that never waits),
-so it always drains; decoding happens on the worker's loop, once per new θ.
+callback that only queues the payload (a bounded queue: a worker that falls far behind loses the
+oldest, which its :class:`~dfd.protocol.delta.ThetaFollower` sees as a gap), so it always drains;
+decoding, applying deltas and checking digests happen on the worker's loop. When the follower
+wants a keyframe (no θ yet, a gap, a digest mismatch, a new learner) the transport asks the
+learner's ``latest_theta`` queryable without waiting for the answer: the reply joins the same
+queue, and until then the worker keeps evaluating the last θ it verified.
 """
 
 from __future__ import annotations
@@ -11,6 +15,7 @@ import json
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -18,6 +23,7 @@ from pathlib import Path
 import zenoh
 
 from dfd.protocol.codec import ThetaMessage, decode_theta
+from dfd.protocol.delta import Outcome, ThetaFollower, decode_theta_stream
 from dfd.protocol.errors import ProtocolError
 from dfd.protocol.keys import DISCOVER_CONFIG, Keys
 from dfd.protocol.runconfig import RunConfig, decode_run_config
@@ -25,13 +31,21 @@ from dfd.protocol.zenoh_config import build_config
 
 log = logging.getLogger(__name__)
 
+THETA_QUEUE = 256
+"""θ messages held between two passes of the worker loop (deltas come one per update)."""
+KEYFRAME_RETRY_S = 2.0
+"""A keyframe asked for and not received is asked for again after this long."""
+
 
 class WorkerTransport:
     def __init__(self, session: zenoh.Session) -> None:
         self.session = session
         self._lock = threading.Lock()
-        self._theta_payload: bytes | None = None
-        self._theta_seq = 0
+        self._theta_queue: deque[bytes] = deque(maxlen=THETA_QUEUE)
+        self.follower = ThetaFollower()
+        self._taken: tuple[int, int] | None = None  # (incarnation, update) last handed out
+        self._keyframe_asked = -1e9
+        self.keyframe_requests = 0
         self._ended: set[int] = set()
         self._decls: list = []
         self._pubs: dict[str, zenoh.Publisher] = {}
@@ -67,7 +81,10 @@ class WorkerTransport:
         return None
 
     def fetch_theta(self, keys: Keys, timeout: float = 2.0) -> ThetaMessage | None:
-        best = None
+        """Ask for the learner's keyframe and wait for it: the newest verified θ once one came,
+        None if no learner answered."""
+        answered = False
+        self.keyframe_requests += 1
         for reply in self.session.get(keys.latest_theta, timeout=timeout):
             if reply.ok is None:
                 continue
@@ -77,9 +94,13 @@ class WorkerTransport:
                 self.bad_theta += 1
                 log.warning("ignoring a malformed θ reply: %s", exc)
                 continue
-            if best is None or msg.update > best.update:
-                best = msg
-        return best
+            self.follower.feed(msg)
+            answered = True
+        self._keyframe_asked = time.monotonic()
+        if not answered:
+            return None
+        self._take_queued()
+        return self._hand_out(always=True)
 
     # --------------------------------------------------------------- subscriptions
     def attach(self, keys: Keys, worker_id: str) -> None:
@@ -98,9 +119,12 @@ class WorkerTransport:
         )
 
     def _on_theta(self, sample: zenoh.Sample) -> None:
-        with self._lock:
-            self._theta_payload = sample.payload.to_bytes()
-            self._theta_seq += 1
+        self._theta_queue.append(sample.payload.to_bytes())
+
+    def _on_keyframe_reply(self, reply: zenoh.Reply) -> None:
+        ok = reply.ok
+        if ok is not None:
+            self._theta_queue.append(ok.payload.to_bytes())
 
     def _on_control(self, sample: zenoh.Sample) -> None:
         try:
@@ -114,23 +138,53 @@ class WorkerTransport:
             self.bad_control += 1
 
     def has_theta(self) -> bool:
-        """True if a θ arrived that :meth:`take_theta` has not taken yet (one atomic read)."""
-        return self._theta_payload is not None
+        """True if a θ message arrived that :meth:`take_theta` has not taken yet."""
+        return bool(self._theta_queue)
 
     def take_theta(self) -> ThetaMessage | None:
-        """The newest θ received since the last call, decoded; None if none arrived."""
-        if self._theta_payload is None:  # the common case, without the lock (one atomic read)
+        """The newest verified θ if it is newer than the last one handed out, else None.
+
+        Keyframes and deltas received since the last call go through the follower in order;
+        when it wants a keyframe, one is asked for (at most every KEYFRAME_RETRY_S)."""
+        if self._theta_queue:
+            self._take_queued()
+        if self.follower.keyframe_wanted and self.keys is not None:
+            now = time.monotonic()
+            if now - self._keyframe_asked >= KEYFRAME_RETRY_S:
+                self._keyframe_asked = now
+                self.keyframe_requests += 1
+                self.session.get(
+                    self.keys.latest_theta, self._on_keyframe_reply, timeout=KEYFRAME_RETRY_S
+                )
+        return self._hand_out()
+
+    def _take_queued(self) -> None:
+        q = self._theta_queue
+        while q:
+            payload = q.popleft()
+            try:
+                msg = decode_theta_stream(payload)
+            except ProtocolError as exc:
+                self.bad_theta += 1
+                log.warning("ignoring a malformed θ: %s", exc)
+                continue
+            if self.follower.feed(msg) is Outcome.MISMATCH:
+                log.warning(
+                    "θ delta to update %d does not reconstruct the learner's θ (digest): "
+                    "asking for a keyframe, evaluating update %d meanwhile",
+                    msg.update,
+                    self.follower.current.update if self.follower.current else -1,
+                )
+
+    def _hand_out(self, always: bool = False) -> ThetaMessage | None:
+        cur = self.follower.current
+        if cur is None:
             return None
-        with self._lock:
-            payload, self._theta_payload = self._theta_payload, None
-        if payload is None:
+        key = (cur.incarnation, cur.update)
+        if key == self._taken and not always:
             return None
-        try:
-            return decode_theta(payload)
-        except ProtocolError as exc:
-            self.bad_theta += 1
-            log.warning("ignoring a malformed θ: %s", exc)
-            return None
+        self._taken = key
+        return cur
 
     def ended(self, incarnation: int) -> bool:
         with self._lock:
