@@ -5,11 +5,13 @@ Sizes for the paper's Hopper-v5 policy (gaussian-mlp 64-64, obs 11, act 3, d = 5
 at zlib level 1, an initial θ encodes to 18559 B (86.9% of raw), a trained-like θ (init plus 1398
 steps of 0.01·N(0, I)) to 18730 B (87.7%), a θ of N(0, 1) entries to 18653 B (87.3%); levels 6
 and 9 save under 1% more. Byte shuffling lets zlib squeeze the sign/exponent plane; the low
-mantissa bytes are noise, so about 13% is what lossless compression can take off float32 θ.
+mantissa bytes are noise, so about 13% is what lossless compression can take off float32 θ
+(which is why θ goes out as sign deltas between keyframes: ``tests/protocol/test_delta.py``).
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
 import tracemalloc
 import zlib
@@ -27,6 +29,7 @@ from dfd.protocol.codec import (
     ThetaMessage,
     decode_theta,
     encode_theta,
+    theta_digest,
 )
 from dfd.protocol.errors import INT64_MAX, ProtocolError
 from dfd.protocol.policy import PolicySpec
@@ -74,12 +77,29 @@ def _shuffle(*arrays: np.ndarray) -> bytes:
     return b"".join(values[j::4] for j in range(4))
 
 
+def _digest_of_payload(payload: object, d: object, obs_dim: object) -> bytes:
+    """The digest a writer would put beside ``payload``: of its θ ‖ mean ‖ std, if it inflates
+    to them (8 zero bytes otherwise, for messages that must fail before the digest is checked)."""
+    if type(d) is not int or type(obs_dim) is not int or d < 1 or obs_dim < 1:
+        return bytes(8)
+    n = d + 2 * obs_dim
+    try:
+        raw = zlib.decompress(payload)  # type: ignore[arg-type]
+    except (TypeError, zlib.error):
+        return bytes(8)
+    if len(raw) != 4 * n:
+        return bytes(8)
+    flat = np.frombuffer(raw, np.uint8).reshape(4, n).T.copy().view("<f4").reshape(n)
+    return theta_digest(flat[:d], flat[d : d + obs_dim], flat[d + obs_dim :])
+
+
 def _message(payload: bytes, d: int, obs_dim: int, **kw: object) -> bytes:
     fields = {"version": THETA_FORMAT, "inc": 7, "update": 3, "quota": 0, "clip": 5.0}
     fields.update(kw)
+    digest = fields.get("digest", _digest_of_payload(payload, d, obs_dim))
     return msgpack.packb(
         [fields["version"], fields["inc"], fields["update"], fields["quota"], fields["clip"]]
-        + [d, obs_dim, payload]
+        + [d, obs_dim, payload, digest]
     )
 
 
@@ -115,7 +135,13 @@ def test_round_trip_is_bit_exact(msg: ThetaMessage, level: int) -> None:
 def test_wire_layout_is_as_documented(msg: ThetaMessage, level: int) -> None:
     payload = zlib.compress(_shuffle(msg.theta, msg.obs_mean, msg.obs_std), level)
     header = [THETA_FORMAT, msg.incarnation, msg.update, msg.eval_quota, msg.obs_clip]
-    expected = msgpack.packb([*header, msg.num_params, msg.obs_dim, payload])
+    digest = hashlib.blake2b(
+        msg.theta.astype("<f4").tobytes()
+        + msg.obs_mean.astype("<f4").tobytes()
+        + msg.obs_std.astype("<f4").tobytes(),
+        digest_size=8,
+    ).digest()
+    expected = msgpack.packb([*header, msg.num_params, msg.obs_dim, payload, digest])
     assert encode_theta(msg, level) == expected
 
 
@@ -191,7 +217,11 @@ def test_malformed_messages_give_clear_errors() -> None:
         (_message(good[:-3] + bytes([good[-3] ^ 1]) + good[-2:], 10, 2), "corrupt"),
         (_message(b"not zlib", 10, 2), "corrupt"),
         (_message(good, 10, 2) + b"\x00", "trailing bytes"),
-        (_message(good, 10, 2, version=2), "format 2 is not supported"),
+        (_message(good, 10, 2, version=1), "format 1 is not supported"),
+        (_message(good, 10, 2, version=3), "format 3 is not supported"),
+        (_message(good, 10, 2, digest=bytes(8)), "digest 0000000000000000 does not match"),
+        (_message(good, 10, 2, digest=bytes(7)), "digest must be 8 bytes"),
+        (_message(good, 10, 2, digest="x" * 8), "digest must be 8 bytes"),
         (_message(good, 10, 2, version="1"), "format"),
         (_message(good, 0, 2), "d must be an int in"),
         (_message(good, MAX_PARAMS + 1, 2), "d must be an int in"),
@@ -205,7 +235,7 @@ def test_malformed_messages_give_clear_errors() -> None:
         (_message(good, 10, 2, clip=-5.0), "obs_clip"),
         (_message(good, 10, 2, clip="5"), "obs_clip"),
         (_message(good.decode("latin-1"), 10, 2), "payload must be bin"),
-        (msgpack.packb([1, 7, 3, 0, 5.0, 10, 2]), "array of 8 fields, got an array of 7"),
+        (msgpack.packb([2, 7, 3, 0, 5.0, 10, 2, good]), "array of 9 fields, got an array of 8"),
         (msgpack.packb({"theta": good}), "not a valid msgpack"),
         (b"", "empty"),
         ("text", "expected bytes"),
