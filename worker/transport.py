@@ -34,7 +34,9 @@ log = logging.getLogger(__name__)
 THETA_QUEUE = 256
 """θ messages held between two passes of the worker loop (deltas come one per update)."""
 KEYFRAME_RETRY_S = 2.0
-"""A keyframe asked for and not received is asked for again after this long."""
+"""A keyframe query is answered within this long or given up (and asked again if still wanted)."""
+KEYFRAME_MIN_GAP_S = 0.1
+"""Keyframe queries start at most this often, whatever the learner answers."""
 
 
 class WorkerTransport:
@@ -45,6 +47,7 @@ class WorkerTransport:
         self.follower = ThetaFollower()
         self._taken: tuple[int, int] | None = None  # (incarnation, update) last handed out
         self._keyframe_asked = -1e9
+        self._keyframe_pending = False  # a query is out and has not finished
         self.keyframe_requests = 0
         self._ended: set[int] = set()
         self._decls: list = []
@@ -126,6 +129,9 @@ class WorkerTransport:
         if ok is not None:
             self._theta_queue.append(ok.payload.to_bytes())
 
+    def _on_keyframe_done(self) -> None:
+        self._keyframe_pending = False
+
     def _on_control(self, sample: zenoh.Sample) -> None:
         try:
             obj = json.loads(sample.payload.to_bytes())
@@ -150,11 +156,14 @@ class WorkerTransport:
             self._take_queued()
         if self.follower.keyframe_wanted and self.keys is not None:
             now = time.monotonic()
-            if now - self._keyframe_asked >= KEYFRAME_RETRY_S:
-                self._keyframe_asked = now
+            due = not self._keyframe_pending or now - self._keyframe_asked >= 2 * KEYFRAME_RETRY_S
+            if due and now - self._keyframe_asked >= KEYFRAME_MIN_GAP_S:
+                self._keyframe_asked, self._keyframe_pending = now, True
                 self.keyframe_requests += 1
                 self.session.get(
-                    self.keys.latest_theta, self._on_keyframe_reply, timeout=KEYFRAME_RETRY_S
+                    self.keys.latest_theta,
+                    zenoh.handlers.Callback(self._on_keyframe_reply, self._on_keyframe_done),
+                    timeout=KEYFRAME_RETRY_S,
                 )
         return self._hand_out()
 
