@@ -8,8 +8,9 @@ relay: a Zenoh session that republishes the learner's θ stream on another run's
 delta, flipping a sign bit of another (a valid message that reconstructs a wrong θ) and truncating
 a third, and that answers the probe's keyframe queries from its own follower of the stream. In the
 second the probe joins late, directly on the learner, and the learner is stopped and resumed (a
-new incarnation) on the same port while the probe's session stays open. Each run ends with the probe's θ equal, bit for bit, to the θ
-in the learner's final checkpoint (the θ it paired results with).
+new incarnation) on the same port while the probe's session stays open. Each run ends with the
+probe's θ equal, bit for bit, to the θ in the learner's final checkpoint (the θ it paired results
+with).
 """
 
 from __future__ import annotations
