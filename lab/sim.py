@@ -53,7 +53,7 @@ from dfd.learner.service import (
     write_summary,
 )
 from dfd.learner.state import save_state
-from dfd.protocol.codec import ThetaMessage, encode_theta
+from dfd.protocol.codec import ThetaMessage
 from dfd.protocol.noise import NoiseTable
 from dfd.protocol.policy import PolicySpec
 from dfd.protocol.records import Result
@@ -181,7 +181,7 @@ def measure_step_s(
 def measure_update_s(
     opts: LearnerOptions, n_values=(40, 400), repeats: int = 15
 ) -> tuple[float, float]:
-    """(fixed, per-result) seconds of a real update (estimate, optimizer, θ encode) by a fit."""
+    """(fixed, per-result) seconds of a real update (estimate, optimizer, θ delta) by a fit."""
     obs_dim, act_dim, max_steps = _env_facts(opts.env)
     out = []
     for n in n_values:
@@ -196,7 +196,7 @@ def measure_update_s(
                 learner.ingest_result(Result(float(rng.normal()), off, 10, learner.update))
             t0 = time.perf_counter()
             learner.step()
-            encode_theta(learner.theta_message(1))
+            learner.theta_wire(1)  # what the service publishes: a delta, or a keyframe
             times.append(time.perf_counter() - t0)
         out.append((n, float(np.min(times))))  # the least disturbed by other load
     (n0, t0_), (n1, t1_) = out

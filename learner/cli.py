@@ -141,6 +141,7 @@ def simulate(
     noise_size: Annotated[str, _opt("noise_size")] = str(_D.noise_size),
     noise_seed: Annotated[int, _opt("noise_seed")] = _D.noise_seed,
     obs_clip: Annotated[float, _opt("obs_clip")] = _D.obs_clip,
+    keyframe_every: Annotated[int, _opt("keyframe_every")] = _D.keyframe_every,
     workers: Annotated[int, typer.Option("--workers", help="Simulated worker processes W.")] = 2,
     envs_per_worker: Annotated[int, _opt("envs_per_worker")] = _D.envs_per_worker,
     speed_spread: Annotated[
@@ -196,6 +197,7 @@ def simulate(
                 "noise_size": noise_size,
                 "noise_seed": noise_seed,
                 "obs_clip": obs_clip,
+                "keyframe_every": keyframe_every,
                 "envs_per_worker": envs_per_worker,
                 "progress": "log",
             }
