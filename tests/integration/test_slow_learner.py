@@ -269,8 +269,9 @@ def test_a_stopped_learner_drops_no_worker_and_catches_up(tmp_path):
 
 # ====================================================================== a stopped worker
 
-BIG_POLICY = ("--policy", "gaussian-mlp", "--hidden", "512,512")
-"""d = 266,754: a θ message of about 1 MB, so a stopped worker's socket buffers fill in seconds."""
+BIG_POLICY = ("--policy", "gaussian-mlp", "--hidden", "512,512", "--keyframe-every", "1")
+"""d = 266,754: a θ message of about 1 MB (every θ in full, no deltas), so a stopped worker's
+socket buffers fill in seconds."""
 
 
 def run_stopped_worker(tmp_path: Path, stop_s: float = STOP_S) -> dict:
