@@ -151,7 +151,8 @@ class WorkerTransport:
         """The newest verified θ if it is newer than the last one handed out, else None.
 
         Keyframes and deltas received since the last call go through the follower in order;
-        when it wants a keyframe, one is asked for (at most every KEYFRAME_RETRY_S)."""
+        when it wants a keyframe, one is asked for: one query at a time, the next as soon as the
+        last has finished (at least KEYFRAME_MIN_GAP_S later)."""
         if self._theta_queue:
             self._take_queued()
         if self.follower.keyframe_wanted and self.keys is not None:
