@@ -284,8 +284,9 @@ def test_a_stopped_learner_drops_no_worker_and_catches_up(tmp_path):
 
 # ====================================================================== a stopped worker
 
-BIG_POLICY = ("--policy", "gaussian-mlp", "--hidden", "512,512")
-"""d = 266,754: a θ message of about 1 MB, so a stopped worker's socket buffers fill in seconds."""
+BIG_POLICY = ("--policy", "gaussian-mlp", "--hidden", "512,512", "--keyframe-every", "1")
+"""d = 266,754: a θ message of about 1 MB (every θ in full, no deltas), so a stopped worker's
+socket buffers fill in seconds."""
 STOPPED_LEASE_S = 240.0
 """Zenoh lease of the stopped-worker run: Zenoh's 10 s would close the stopped worker's transport
 on a machine so busy that the learner needs longer than the rest of it for 3 updates."""
