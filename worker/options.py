@@ -26,6 +26,10 @@ class WorkerOptions:
     """Zenoh session mode: client (of the learner or a router) or peer."""
     zenoh_config: Path | None = None
     """Zenoh JSON5 config file (TLS, auth, ...); the flags above override it."""
+    host_link: str = "router"
+    """How --procs N > 1 reach --connect: router (this process runs a Zenoh router, the host's one
+    link upstream, and the rollout processes are its clients over a unix socket, so each θ crosses
+    the host's link once) or direct (every process opens its own link: N copies of each θ)."""
     seed: int | None = None
     """Seed of the worker's random state (default: fresh entropy); process i uses seed + i."""
     wait_s: float = 0.0
@@ -44,6 +48,8 @@ class WorkerOptions:
             raise WorkerOptionError(f"--envs-per-proc must be >= 0, got {self.envs_per_proc}")
         if self.mode not in ("client", "peer"):
             raise WorkerOptionError(f"--mode must be client or peer, not {self.mode!r}")
+        if self.host_link not in ("router", "direct"):
+            raise WorkerOptionError(f"--host-link must be router or direct, not {self.host_link!r}")
         if self.wait_s < 0:
             raise WorkerOptionError(f"--wait-s must be >= 0, got {self.wait_s}")
         if not self.pause_after_s > 2.0:

@@ -32,7 +32,12 @@ from dfd.protocol.runconfig import RunConfig
 from dfd.protocol.status import WorkerStatus, encode_status
 from dfd.worker.engine import Engine, default_envs_per_proc
 from dfd.worker.options import WorkerOptions
-from dfd.worker.transport import TransportStopError, WorkerTransport, open_worker_transport
+from dfd.worker.transport import (
+    TransportStopError,
+    WorkerTransport,
+    open_host_router,
+    open_worker_transport,
+)
 
 log = logging.getLogger(__name__)
 
@@ -118,19 +123,23 @@ def _build_engine(cfg: RunConfig, noise: NoiseTable, opts: WorkerOptions, seed: 
     )
 
 
-def run_worker(opts: WorkerOptions, stop: threading.Event, index: int = 0) -> int:
-    """One worker process's life: connect, fetch, run episodes until the run ends or `stop`."""
+def run_worker(
+    opts: WorkerOptions, stop: threading.Event, index: int = 0, via: str | None = None
+) -> int:
+    """One worker process's life: connect, fetch, run episodes until the run ends or `stop`.
+
+    `via` is the endpoint of the host router (`open_host_router`): the process is its client,
+    and --connect, --mode and --zenoh-config are the router's business; None: connect directly.
+    """
     worker_id = f"{socket.gethostname()}-{os.getpid()}-{index}"
     seed = opts.seed + index if opts.seed is not None else int.from_bytes(os.urandom(8), "little")
     counters = WorkerCounters()
+    if via is None:
+        link = {"mode": opts.mode, "connect": opts.connect, "config_file": opts.zenoh_config}
+    else:
+        link = {"mode": "client", "connect": (via,), "config_file": None}
     try:
-        with open_worker_transport(
-            mode=opts.mode,
-            connect=opts.connect,
-            config_file=opts.zenoh_config,
-            stop=stop,
-            wait_s=opts.wait_s,
-        ) as t:
+        with open_worker_transport(**link, stop=stop, wait_s=opts.wait_s) as t:
             keys = _wait_for_run(t, opts, stop)
             _work(t, keys, opts, stop, worker_id, seed, counters)
     except (TransportStopError, WorkerStopError) as exc:
@@ -302,12 +311,27 @@ def _work(
 # ====================================================================== processes
 
 
-def _child_main(opts: WorkerOptions, index: int) -> None:
+PARENT_CHECK_S = 1.0
+
+
+def _child_main(opts: WorkerOptions, index: int, via: str | None = None) -> None:
     _setup_logging(opts.log_level)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda s, f: stop.set())
-    raise SystemExit(run_worker(opts, stop, index))
+    if via is not None:
+        # The host router lives in the parent: a parent killed outright leaves this process
+        # nothing to talk to, so it stops instead of waiting forever for a router gone for good.
+        parent = os.getppid()
+
+        def watch_parent() -> None:
+            while not stop.wait(PARENT_CHECK_S):
+                if os.getppid() != parent:
+                    log.warning("the dfd-worker parent process is gone: stopping")
+                    stop.set()
+
+        threading.Thread(target=watch_parent, name="parent-watch", daemon=True).start()
+    raise SystemExit(run_worker(opts, stop, index, via))
 
 
 def _setup_logging(level: str) -> None:
@@ -349,17 +373,31 @@ def _cgroup_cpu_quota(root: str = "/sys/fs/cgroup") -> float | None:
 
 
 def run(opts: WorkerOptions) -> int:
-    """`dfd-worker`: one process, or `--procs N` spawned processes sharing one noise table."""
+    """`dfd-worker`: one process, or `--procs N` spawned processes sharing one noise table.
+
+    With N > 1 and --host-link router (the default), this process runs the host router, the
+    host's one Zenoh link upstream, and the N processes are its clients; it closes the router
+    once they have all exited. One process connects directly: it is the only link either way.
+    """
     _setup_logging(opts.log_level)
+    try:
+        return _run(opts)
+    finally:
+        # Work is over. Python puts back the default handlers while it shuts down, when a
+        # SIGINT or SIGTERM (from a supervisor told the run ended) would kill it with that
+        # signal instead of the exit code: ignored from here, the code stands.
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, signal.SIG_IGN)
+
+
+def _run(opts: WorkerOptions) -> int:
     n_procs = opts.procs or usable_cpus()
     if n_procs <= 1:
         stop = threading.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda s, f: stop.set())
         return run_worker(opts, stop, 0)
-    # spawn, not fork: a fork after a Zenoh session was opened hangs the child
-    ctx = mp.get_context("spawn")
-    procs = [ctx.Process(target=_child_main, args=(opts, i), daemon=False) for i in range(n_procs)]
+    procs: list = []
     stopping = threading.Event()
 
     def forward(signum, frame) -> None:
@@ -373,8 +411,25 @@ def run(opts: WorkerOptions) -> int:
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, forward)
-    for p in procs:
+    if opts.host_link == "direct":
+        return _run_procs(opts, n_procs, None, procs, stopping)
+    with open_host_router(connect=opts.connect, config_file=opts.zenoh_config) as via:
+        return _run_procs(opts, n_procs, via, procs, stopping)
+
+
+def _run_procs(
+    opts: WorkerOptions, n_procs: int, via: str | None, procs: list, stopping: threading.Event
+) -> int:
+    """Start the N rollout processes (their handles go into `procs`, which the signal handler
+    reads) and wait for them all; a signal (`stopping`) gives each 10 s to exit, then kills it."""
+    # spawn, not fork: a fork after a Zenoh session was opened hangs the child
+    ctx = mp.get_context("spawn")
+    for i in range(n_procs):
+        if stopping.is_set():
+            break
+        p = ctx.Process(target=_child_main, args=(opts, i, via), daemon=False)
         p.start()
+        procs.append(p)
     codes = []
     for p in procs:
         while p.exitcode is None:

@@ -3,12 +3,22 @@
 Workers run in client mode (peers would form a full mesh through gossip). The θ subscription is a
 callback that only keeps the newest payload (older θ are worthless to a worker that never waits),
 so it always drains; decoding happens on the worker's loop, once per new θ.
+
+A host with several rollout processes has one link upstream: `open_host_router` runs a Zenoh
+router in the `dfd-worker` parent, connected to `--connect` with the `--zenoh-config` (TLS,
+credentials), and listening only on a unix socket in a directory of mode 0700, so that no other
+host and no other user of this one can reach it. The rollout processes are its clients; every
+message they subscribe to crosses the host's link once, whatever their number, and the router
+fans it out locally (through shared memory when Zenoh's is on).
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import os
+import shutil
+import tempfile
 import threading
 import time
 from collections.abc import Iterator
@@ -228,6 +238,73 @@ def _open_session(
                 stop.wait(0.5)
             else:
                 time.sleep(0.5)
+
+
+HOST_ROUTER_SOCKET = "router.sock"
+LOCAL_PROTOCOL = "unixsock-stream"
+_MAX_SOCKET_PATH = 100  # sun_path holds 108 bytes on Linux, 104 on macOS
+
+
+def _socket_dir() -> str:
+    """A fresh directory of mode 0700 for the router's socket, short enough for sun_path."""
+    path = tempfile.mkdtemp(prefix="dfd-worker-")
+    if len(os.path.join(path, HOST_ROUTER_SOCKET)) > _MAX_SOCKET_PATH:
+        os.rmdir(path)
+        path = tempfile.mkdtemp(prefix="dfd-worker-", dir="/tmp")
+    return path
+
+
+def host_router_config(
+    *, connect: tuple[str, ...], config_file: Path | None, endpoint: str, multicast: bool = False
+) -> zenoh.Config:
+    """The host router's config: the worker's file and `connect` upstream, `endpoint` below.
+
+    The file's own listen endpoints are replaced by `endpoint` (a worker host serves nothing to
+    the network), its mode by "router", and gossip is off: the router talks to what it connects
+    to and to its own processes, never to other workers' routers. A file that restricts
+    `transport/link/protocols` gets the unix socket added to the list.
+    """
+    config = build_config(
+        mode="router",
+        listen=(endpoint,),
+        connect=connect,
+        config_file=config_file,
+        multicast=multicast,
+        overrides={"scouting/gossip/enabled": False},
+    )
+    protocols = json.loads(config.get_json("transport/link/protocols"))
+    if isinstance(protocols, list) and LOCAL_PROTOCOL not in protocols:
+        config.insert_json5("transport/link/protocols", json.dumps([*protocols, LOCAL_PROTOCOL]))
+    hold_blocked_puts(config)
+    return config
+
+
+@contextmanager
+def open_host_router(
+    *, connect: tuple[str, ...], config_file: Path | None, multicast: bool = False
+) -> Iterator[str]:
+    """Run this host's Zenoh router; yields the endpoint its rollout processes connect to.
+
+    The router opens at once and keeps connecting upstream in the background (and reconnects
+    after a lost link), so a learner that is not up yet is waited for by the processes, as
+    without it. The socket's directory is removed on the way out.
+    """
+    sock_dir = _socket_dir()
+    endpoint = f"{LOCAL_PROTOCOL}/{os.path.join(sock_dir, HOST_ROUTER_SOCKET)}"
+    try:
+        config = host_router_config(
+            connect=connect, config_file=config_file, endpoint=endpoint, multicast=multicast
+        )
+        session = zenoh.open(config)
+        try:
+            log.info(
+                "host router: %s upstream, rollout processes on %s", ",".join(connect), endpoint
+            )
+            yield endpoint
+        finally:
+            session.close()
+    finally:
+        shutil.rmtree(sock_dir, ignore_errors=True)
 
 
 @contextmanager
