@@ -112,6 +112,7 @@ class Learner:
         self.last_estimate = None
         self.worker_status: dict[str, tuple[float, WorkerStatus]] = {}  # key: (when, last)
         self.results_by_worker: Counter[str] = Counter()
+        self.staleness_by_worker: Counter[str] = Counter()  # Σ (update at arrival − r.update)
         self._rlog = _RateLimitedLog()
 
     # ------------------------------------------------------------------ construction
@@ -157,12 +158,15 @@ class Learner:
         except ProtocolError as exc:
             self._reject("malformed", str(exc), now)
             return
-        accepted = 0
+        accepted = staleness = 0
         for r in results:
-            accepted += self.ingest_result(r, now)
+            if self.ingest_result(r, now):
+                accepted += 1
+                staleness += self.update - r.update
         if worker is not None and accepted:
             if worker in self.results_by_worker or len(self.results_by_worker) < 10_000:
                 self.results_by_worker[worker] += accepted
+                self.staleness_by_worker[worker] += staleness
 
     def ingest_result(self, r: Result, now: float = 0.0) -> int:
         """Validate one record and hand it to the batcher; 1 if it was taken in, else 0."""
@@ -242,6 +246,13 @@ class Learner:
                 "peak_rss_mib": round(s.rss / 2**20, 1),
             }
             for key, (_, s) in self.worker_status.items()
+        }
+
+    def mean_staleness_by_worker(self) -> dict[str, float]:
+        """Per worker, the mean over its accepted results of the learner's update when the result
+        arrived minus the update of the θ it was evaluated on (how far behind its θ was)."""
+        return {
+            w: round(self.staleness_by_worker[w] / n, 3) for w, n in self.results_by_worker.items()
         }
 
     def _reject(self, reason: str, msg: str, now: float) -> None:
@@ -363,6 +374,7 @@ class Learner:
             "rejected": sum(self.rejected.values()),
             "rejected_by_reason": dict(self.rejected),
             "results_by_worker": dict(self.results_by_worker),
+            "mean_staleness_by_worker": self.mean_staleness_by_worker(),
             "worker_status": self.worker_table(),
             "stop_reason": stop_reason,
             "completed": self.budget_left <= 0,

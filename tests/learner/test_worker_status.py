@@ -57,3 +57,20 @@ def test_reports_from_too_many_workers_are_dropped_and_counted(learner, monkeypa
     # once the others are stale, a new worker takes a stale one's place
     learner.ingest_status(keys.status("w4"), status(0.9, 50.0), now=STATUS_FRESH_S + 0.5)
     assert "w4" in learner.worker_table() and learner.rejected["status_overflow"] == 1
+
+
+def test_mean_staleness_by_worker_counts_accepted_results_at_arrival(learner):
+    """Per worker: the learner's update on arrival minus each accepted result's θ update."""
+    from dfd.protocol.records import Result, encode_results
+
+    keys = Keys("st")
+    inc = learner.incarnation
+    learner.update = 5
+    fresh = [Result(1.0, 2 * i, 10, 5) for i in range(3)]
+    late = [Result(1.0, 2 * i, 10, u) for i, u in enumerate((2, 3))]
+    future = [Result(1.0, 0, 10, 9)]  # rejected: not counted
+    learner.ingest_results(keys.results_for(inc, "near"), encode_results(fresh))
+    learner.ingest_results(keys.results_for(inc, "far"), encode_results(late + future))
+    assert learner.rejected["future_update"] == 1
+    assert learner.results_by_worker == {"near": 3, "far": 2}
+    assert learner.mean_staleness_by_worker() == {"near": 0.0, "far": 2.5}
