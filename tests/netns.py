@@ -14,7 +14,11 @@ address or route is added to the namespace the tests run in, and the hosts have 
 so nothing sent inside a lab can leave it.
 
 `cut()` sets the host's hub port down, like unplugging its cable at the switch: the host keeps its
-address and open sockets, and packets are lost until `restore()`.
+address and open sockets, and packets are lost until `restore()`. `shape()` makes the host's link
+thin (a rate limit and a delay, with tc), `link_bytes()` reads its interface counters, and
+`own_shm()` wraps a command so that it runs with a /dev/shm of its own: namespaces share the
+machine's /dev/shm, through which Zenoh's shared-memory transport carries large payloads past the
+veth, so a host that must behave like another machine for link measurements needs its own.
 
 Needs root (CAP_NET_ADMIN, CAP_SYS_ADMIN) and iproute2; `netns_unavailable_reason()` says why a
 lab cannot be built here. Cleanup is always done: processes started with `popen` are terminated,
@@ -29,6 +33,7 @@ import atexit
 import ctypes
 import ipaddress
 import itertools
+import json
 import logging
 import os
 import re
@@ -82,6 +87,123 @@ def netns_unavailable_reason() -> str | None:
     finally:
         _ip("netns", "del", probe, check=False)
     return None
+
+
+def tc_unavailable_reason(*kinds: str) -> str | None:
+    """None if tc can attach each qdisc kind in `kinds` here (e.g. "tbf", "netem"), else why."""
+    if shutil.which("tc") is None:
+        return "tc (iproute2) is not installed"
+    probe = f"{PREFIX}{os.getpid()}x{next(_counter)}-tcprobe"
+    try:
+        _ip("netns", "add", probe)
+    except (NetnsError, OSError, subprocess.SubprocessError) as exc:
+        return f"'ip netns add' failed: {exc}"
+    try:
+        _ip("-n", probe, "link", "add", "v0", "type", "veth", "peer", "name", "v1")
+        for kind in kinds:
+            args = {"tbf": TBF_PROBE, "netem": ["netem", "delay", "1ms"]}.get(kind, [kind])
+            proc = _tc(probe, "qdisc", "replace", "dev", "v0", "root", *args, check=False)
+            if proc.returncode != 0:
+                return f"tc qdisc {kind} is not available here: {proc.stderr.strip()}"
+    except NetnsError as exc:
+        return f"cannot create a veth pair in a namespace: {exc}"
+    finally:
+        _ip("netns", "del", probe, check=False)
+    return None
+
+
+TBF_PROBE = ["tbf", "rate", "1mbit", "burst", "32kbit", "latency", "400ms"]
+
+
+def _tc(netns: str, *args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
+    proc = subprocess.run(
+        ["ip", "netns", "exec", netns, "tc", *args], capture_output=True, text=True, timeout=30
+    )
+    if check and proc.returncode != 0:
+        raise NetnsError(f"tc {' '.join(args)}: {proc.stderr.strip() or proc.returncode}")
+    return proc
+
+
+def own_shm(argv: Sequence[str], *, hostname: str | None = None, size: str = "1g") -> list[str]:
+    """`argv` run in a mount namespace of its own with an empty tmpfs on /dev/shm (and, if given,
+    its own host name), as on a separate machine. Prefix it with `Host.command` or pass it to
+    `Host.popen`: ``host.popen(own_shm([...], hostname="thin"))``. Its processes share that
+    /dev/shm with each other and with nothing else."""
+    script = f"mount -t tmpfs -o size={size} dfd-shm /dev/shm"
+    if hostname is not None:
+        if not _HOST_NAME_RE.match(hostname):
+            raise ValueError(f"host name must match {_HOST_NAME_RE.pattern}, got {hostname!r}")
+        script += f" && hostname {hostname}"
+    uts = ["--uts"] if hostname is not None else []
+    return ["unshare", "--mount", *uts, "sh", "-c", script + ' && exec "$@"', "sh", *argv]
+
+
+DELAY_PROXY = r"""
+import collections, socket, sys, threading, time
+
+listen_port, host, port, delay = int(sys.argv[1]), sys.argv[2], int(sys.argv[3]), float(sys.argv[4])
+
+
+def pump(src, dst):
+    # every chunk read from src is written to dst `delay` seconds after it was read, in order
+    queue, cv, done = collections.deque(), threading.Condition(), []
+
+    def send():
+        while True:
+            with cv:
+                while not queue and not done:
+                    cv.wait()
+                if not queue:
+                    break
+                due, data = queue.popleft()
+            time.sleep(max(0.0, due - time.monotonic()))
+            try:
+                dst.sendall(data)
+            except OSError:
+                break
+        try:
+            dst.shutdown(socket.SHUT_WR)
+        except OSError:
+            pass
+
+    sender = threading.Thread(target=send, daemon=True)
+    sender.start()
+    while True:
+        try:
+            data = src.recv(65536)
+        except OSError:
+            data = b""
+        with cv:
+            if data:
+                queue.append((time.monotonic() + delay, data))
+            else:
+                done.append(True)
+            cv.notify()
+        if not data:
+            break
+    sender.join()
+
+
+srv = socket.create_server(("127.0.0.1", listen_port))
+print("ready", flush=True)
+while True:
+    conn, _ = srv.accept()
+    try:
+        up = socket.create_connection((host, port), timeout=5)
+    except OSError:
+        conn.close()
+        continue
+    up.settimeout(None)
+    for s in (conn, up):
+        s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    for a, b in ((conn, up), (up, conn)):
+        threading.Thread(target=pump, args=(a, b), daemon=True).start()
+"""
+"""A TCP relay that delays each direction by a fixed time: `python -c DELAY_PROXY LISTEN_PORT
+HOST PORT DELAY_S` listens on 127.0.0.1:LISTEN_PORT and relays every connection to HOST:PORT,
+printing "ready" once it listens. It stands in for netem's delay where the kernel lacks sch_netem:
+run it on a host whose link `shape()` limits, and the delay is added on the host, the rate on the
+wire."""
 
 
 def remove_stale_namespaces() -> list[str]:
@@ -198,6 +320,23 @@ class Host:
         if errors:
             raise NetnsError(f"cannot open a socket in {self.netns}: {errors[0]}") from errors[0]
         return made[0]
+
+    def link_bytes(self) -> tuple[int, int]:
+        """(received, sent) bytes on the host's `eth0` so far, from its interface counters."""
+        out = _ip("-n", self.netns, "-j", "-s", "link", "show", "eth0").stdout
+        stats = json.loads(out)[0]["stats64"]
+        return int(stats["rx"]["bytes"]), int(stats["tx"]["bytes"])
+
+    def shape(self, rate: str = "1mbit", delay_ms: float = 0.0) -> None:
+        """A thin link both ways: tbf at `rate` (burst 32 kbit, queue up to 400 ms) on the host's
+        `eth0` and on its hub port, each with a netem `delay_ms` (one way) below it if non-zero.
+        Check `tc_unavailable_reason("tbf", "netem")` first."""
+        for netns, dev in ((self.netns, "eth0"), (self.lab.hub, self.hub_port)):
+            tbf = ["tbf", "rate", rate, "burst", "32kbit", "latency", "400ms"]
+            _tc(netns, "qdisc", "replace", "dev", dev, "root", "handle", "1:", *tbf)
+            if delay_ms:
+                netem = ["netem", "delay", f"{delay_ms:g}ms", "limit", "10000"]
+                _tc(netns, "qdisc", "replace", "dev", dev, "parent", "1:1", "handle", "10:", *netem)
 
     @property
     def link_up(self) -> bool:

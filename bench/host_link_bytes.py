@@ -1,0 +1,162 @@
+"""θ bytes per update on a worker host's link, for `dfd-worker --procs P`, router or direct.
+
+Two test hosts (network namespaces on one bridge, tests/netns.py): the learner on one, a
+`dfd-worker --procs P` on the other, over TCP. The worker host runs with a /dev/shm of its own
+(`own_shm`): namespaces otherwise share the machine's, and Zenoh's shared-memory transport would
+carry each θ past the veth (the link then shows a small descriptor per update). Once every
+process of the worker host is counted by the learner, the bytes received on the worker host's
+eth0 (interface counters: everything the learner sends it, with TCP/IP headers) are read over a
+window of updates, and divided by the updates the learner made meanwhile and by a raw float32 θ
+(4·d bytes). Sent bytes (results, statistics, status) are shown beside them.
+
+    sudo python bench/host_link_bytes.py                      # P = 1, 2, 8; router and direct
+    sudo python bench/host_link_bytes.py --procs 2 --window-s 30 --env Hopper-v5
+
+The learner runs the env's defaults (the paper's policy and N = 40) with a small noise table
+(`--noise-size`, it does not change θ's size). Needs root (namespaces, mounts).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))  # the namespace lab lives in tests/
+
+from tests.netns import NetnsLab, netns_unavailable_reason, own_shm  # noqa: E402
+
+PORT = 7447  # inside the lab's own namespaces
+
+
+def _cli(module: str, *args: str) -> list[str]:
+    return [sys.executable, "-m", module, *args]
+
+
+def _rows(run_dir: Path) -> list[dict]:
+    path = run_dir / "metrics.jsonl"
+    if not path.exists():
+        return []
+    text = path.read_text()
+    text = text[: text.rfind("\n") + 1]
+    return [m for m in map(json.loads, filter(str.strip, text.splitlines())) if "workers" in m]
+
+
+def _wait(pred, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"timed out waiting for {what}")
+        time.sleep(0.2)
+
+
+def param_count(env: str) -> int:
+    import gymnasium as gym
+
+    from dfd.learner.options import LearnerOptions
+    from dfd.protocol.policy import PolicySpec
+
+    o = LearnerOptions(env=env)
+    e = gym.make(env)
+    try:
+        spaces = (e.observation_space, e.action_space)
+        spec = PolicySpec.from_spaces(o.policy, *spaces, tuple(o.hidden))
+    finally:
+        e.close()
+    return spec.num_params
+
+
+def measure(
+    procs: int, host_link: str, *, env: str, noise_size: int, window_s: float, work: Path
+) -> dict:
+    """One learner host, one worker host with --procs `procs`; the link's bytes per update."""
+    run_dir = work / f"run-{procs}-{host_link}"
+    with NetnsLab() as lab:
+        server, host = lab.add_host("learner"), lab.add_host("whost")
+        endpoint = f"tcp/{server.ip}:{PORT}"
+        with (work / "learner.log").open("a") as log:
+            server.popen(
+                _cli("dfd.learner", "serve", "--env", env, "--run-id", "bytes",
+                     "--run-dir", str(run_dir), "--listen", endpoint,
+                     "--noise-size", str(noise_size), "--total-timesteps", "1e12",
+                     "--progress", "log"),
+                stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            )  # fmt: skip
+        with (work / f"worker-{procs}-{host_link}.log").open("w") as log:
+            worker = host.popen(
+                own_shm(
+                    _cli("dfd.worker", "--connect", endpoint, "--run-id", "bytes",
+                         "--procs", str(procs), "--host-link", host_link),
+                    hostname="whost",
+                ),
+                stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            )  # fmt: skip
+        _wait(
+            lambda: (
+                worker.poll() is None and any(m["workers"] == procs for m in _rows(run_dir)[-3:])
+            ),
+            timeout=300,
+            what=f"the learner to count {procs} workers",
+        )
+        time.sleep(3.0)  # past the first θ fetches and the noise table build
+        rows0, (rx0, tx0), t0 = _rows(run_dir), host.link_bytes(), time.monotonic()
+        time.sleep(window_s)
+        rows1, (rx1, tx1), t1 = _rows(run_dir), host.link_bytes(), time.monotonic()
+        if worker.poll() is not None:
+            raise RuntimeError(f"the worker host's dfd-worker exited {worker.returncode}")
+    updates = rows1[-1]["update"] - rows0[-1]["update"]
+    return {
+        "procs": procs,
+        "host_link": host_link if procs > 1 else "(one process)",
+        "updates": updates,
+        "updates_per_s": updates / (t1 - t0),
+        "rx_per_update": (rx1 - rx0) / max(1, updates),
+        "tx_per_update": (tx1 - tx0) / max(1, updates),
+        "workers": rows1[-1]["workers"],
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--procs", default="1,2,8", help="comma-separated P values")
+    ap.add_argument("--host-links", default="direct,router", help="comma-separated modes")
+    ap.add_argument("--env", default="Hopper-v5")
+    ap.add_argument("--noise-size", type=int, default=2**22)
+    ap.add_argument("--window-s", type=float, default=20.0)
+    args = ap.parse_args()
+    reason = netns_unavailable_reason()
+    if reason is not None:
+        sys.exit(f"cannot build network-namespace test hosts: {reason}")
+    d = param_count(args.env)
+    raw = 4 * d
+    print(f"{args.env}: d = {d}, raw float32 θ = {raw} B; load average {os.getloadavg()}")
+    print(f"window {args.window_s:g} s per row; rx = bytes into the worker host, tx = out of it")
+    print()
+    print("| P | host link | updates | updates/s | θ rx B/update | ÷ raw θ | tx B/update |")
+    print("| ---: | --- | ---: | ---: | ---: | ---: | ---: |")
+    with tempfile.TemporaryDirectory(prefix="dfd-bytes-") as tmp:
+        for p in (int(x) for x in args.procs.split(",")):
+            links = ["direct"] if p == 1 else args.host_links.split(",")
+            for link in links:
+                r = measure(
+                    p, link, env=args.env, noise_size=args.noise_size, window_s=args.window_s,
+                    work=Path(tmp),
+                )  # fmt: skip
+                print(
+                    f"| {p} | {r['host_link']} | {r['updates']} | {r['updates_per_s']:.1f} "
+                    f"| {r['rx_per_update']:,.0f} | {r['rx_per_update'] / raw:.2f} "
+                    f"| {r['tx_per_update']:,.0f} |",
+                    flush=True,
+                )
+    print(f"\nload average after: {os.getloadavg()}")
+
+
+if __name__ == "__main__":
+    main()
