@@ -68,8 +68,13 @@ def _by_host(values: dict[str, float], host: str) -> dict[str, float]:
     return {w: v for w, v in values.items() if w.startswith(host + "-")}
 
 
-def run_thin_link(lab: NetnsLab, tmp_path: Path, window_s: float = 15.0) -> dict:
-    """The scenario; returns its figures (checked by the test, printed by bench/thin_link.py)."""
+def run_thin_link(
+    lab: NetnsLab, tmp_path: Path, window_s: float = 15.0, host_link: str = "router"
+) -> dict:
+    """The scenario; returns its figures (checked by the test, printed by bench/thin_link.py).
+
+    `host_link` is the thin host's --host-link (direct: each of its processes has its own link).
+    """
     server, lan, thin = lab.add_host("learner"), lab.add_host("lan"), lab.add_host("thin")
     netem = tc_unavailable_reason("netem") is None
     thin.shape(RATE, delay_ms=DELAY_MS if netem else 0.0)
@@ -81,7 +86,8 @@ def run_thin_link(lab: NetnsLab, tmp_path: Path, window_s: float = 15.0) -> dict
             return host.popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
 
     def worker(host: Host, connect: str, procs: int) -> subprocess.Popen:
-        argv = cli("dfd-worker", "--connect", connect, "--run-id", RUN_ID, "--procs", str(procs))
+        argv = cli("dfd-worker", "--connect", connect, "--run-id", RUN_ID, "--procs", str(procs),
+                   "--host-link", host_link)  # fmt: skip
         return start(host, own_shm(argv, hostname=host.name), f"worker-{host.name}")
 
     learner = start(
@@ -117,6 +123,7 @@ def run_thin_link(lab: NetnsLab, tmp_path: Path, window_s: float = 15.0) -> dict
         "code": code,
         "worker_codes": worker_codes,
         "delay": "netem" if netem else "relay",
+        "host_link": host_link,
         "updates": updates,
         "updates_per_s": updates / (t1 - t0),
         "thin_rx_per_update": (rx1 - rx0) / max(1, updates),
