@@ -34,6 +34,9 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=1)
     ap.add_argument("--window-s", type=float, default=60.0)
     ap.add_argument("--host-links", default="router,direct", help="the thin host's --host-link")
+    ap.add_argument(
+        "--control", action="store_true", help="also a run with the thin host's link unshaped"
+    )
     args = ap.parse_args()
     reason = netns_unavailable_reason() or tc_unavailable_reason("tbf")
     if reason is not None:
@@ -46,10 +49,15 @@ def main() -> None:
         "| test claims |"
     )
     print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
+    runs = [(link, True) for link in args.host_links.split(",")]
+    if args.control:
+        runs.append(("router", False))
     for _ in range(args.repeat):
-        for link in args.host_links.split(","):
+        for link, shaped in runs:
             with tempfile.TemporaryDirectory(prefix="dfd-thin-") as tmp, NetnsLab() as lab:
-                out = run_thin_link(lab, Path(tmp), window_s=args.window_s, host_link=link)
+                out = run_thin_link(
+                    lab, Path(tmp), window_s=args.window_s, host_link=link, shaped=shaped
+                )
             try:
                 check_thin_link(out)
                 claims = "met"

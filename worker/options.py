@@ -23,7 +23,8 @@ class WorkerOptions:
     """Envs each process steps in lockstep with one batched forward pass (0: the default, 16, or 32
     for envs whose episodes always run to the time limit, such as HalfCheetah-v5)."""
     mode: str = "client"
-    """Zenoh session mode: client (of the learner or a router) or peer."""
+    """Zenoh session mode of a process that connects on its own (--procs 1, --host-link direct):
+    client (of the learner or a router) or peer; the host router is always a router."""
     zenoh_config: Path | None = None
     """Zenoh JSON5 config file (TLS, auth, ...); the flags above override it."""
     host_link: str = "router"

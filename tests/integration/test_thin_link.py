@@ -69,15 +69,21 @@ def _by_host(values: dict[str, float], host: str) -> dict[str, float]:
 
 
 def run_thin_link(
-    lab: NetnsLab, tmp_path: Path, window_s: float = 15.0, host_link: str = "router"
+    lab: NetnsLab,
+    tmp_path: Path,
+    window_s: float = 15.0,
+    host_link: str = "router",
+    shaped: bool = True,
 ) -> dict:
     """The scenario; returns its figures (checked by the test, printed by bench/thin_link.py).
 
-    `host_link` is the thin host's --host-link (direct: each of its processes has its own link).
+    `host_link` is the thin host's --host-link (direct: each of its processes has its own link);
+    `shaped` False leaves its link as fast as the LAN's (the control for the figures).
     """
     server, lan, thin = lab.add_host("learner"), lab.add_host("lan"), lab.add_host("thin")
     netem = tc_unavailable_reason("netem") is None
-    thin.shape(RATE, delay_ms=DELAY_MS if netem else 0.0)
+    if shaped:
+        thin.shape(RATE, delay_ms=DELAY_MS if netem else 0.0)
     endpoint = f"tcp/{server.ip}:{PORT}"
     run_dir = tmp_path / "run"
 
@@ -98,7 +104,7 @@ def run_thin_link(
         "learner",
     )  # fmt: skip
     thin_connect = endpoint
-    if not netem:
+    if shaped and not netem:
         relay = [sys.executable, "-c", DELAY_PROXY, str(PROXY_PORT), server.ip, str(PORT)]
         proxy = start(thin, [*relay, str(DELAY_MS / 1000)], "proxy")
         assert wait_for(lambda: "ready" in (tmp_path / "proxy.log").read_text(), 30)
@@ -122,7 +128,7 @@ def run_thin_link(
     out: dict = {
         "code": code,
         "worker_codes": worker_codes,
-        "delay": "netem" if netem else "relay",
+        "delay": ("netem" if netem else "relay") if shaped else "none (unshaped)",
         "host_link": host_link,
         "updates": updates,
         "updates_per_s": updates / (t1 - t0),
