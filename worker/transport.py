@@ -279,6 +279,34 @@ def host_router_config(
     return config
 
 
+UPSTREAM_WARN_S = 10.0
+
+
+def _watch_upstream(
+    session: zenoh.Session, connect: tuple[str, ...], done: threading.Event
+) -> None:
+    """Log when the router's upstream link comes and goes, and every 10 s while it is down: its
+    processes only see a learner that does not answer, and why (a refused certificate, a wrong
+    address) is in Zenoh's own log."""
+    where = ",".join(connect)
+    up, since = False, time.monotonic()
+    while not done.wait(1.0):
+        now_up = bool(list(session.info.routers_zid()) or list(session.info.peers_zid()))
+        if now_up != up:
+            if now_up:
+                log.info("host router: connected to %s", where)
+            else:
+                log.warning("host router: lost its link to %s; reconnecting", where)
+            up, since = now_up, time.monotonic()
+        elif not up and time.monotonic() - since >= UPSTREAM_WARN_S:
+            log.warning(
+                "host router: no link to %s for %.0f s (RUST_LOG=zenoh=info says why)",
+                where,
+                time.monotonic() - since,
+            )
+            since = time.monotonic()
+
+
 @contextmanager
 def open_host_router(
     *, connect: tuple[str, ...], config_file: Path | None, multicast: bool = False
@@ -296,12 +324,20 @@ def open_host_router(
             connect=connect, config_file=config_file, endpoint=endpoint, multicast=multicast
         )
         session = zenoh.open(config)
+        done = threading.Event()
+        watch = threading.Thread(
+            target=_watch_upstream, args=(session, connect, done), name="host-router", daemon=True
+        )
         try:
             log.info(
                 "host router: %s upstream, rollout processes on %s", ",".join(connect), endpoint
             )
+            watch.start()
             yield endpoint
         finally:
+            done.set()
+            if watch.is_alive():
+                watch.join(timeout=2.0)
             session.close()
     finally:
         shutil.rmtree(sock_dir, ignore_errors=True)

@@ -114,7 +114,7 @@ def test_procs_of_a_host_share_one_link_through_its_router(tmp_path, host_link, 
     assert set(summary["worker_status"]) == set(used)
     assert wait_for(lambda: links_to(port) == 0, timeout=10)
     text = log.read_text()
-    assert ("host router:" in text) == (host_link == "router"), text
+    assert ("host router: connected to tcp/127.0.0.1" in text) == (host_link == "router"), text
 
 
 def test_the_host_router_goes_on_sigterm_and_its_processes_when_it_is_killed(tmp_path):
