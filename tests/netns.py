@@ -101,10 +101,17 @@ def tc_unavailable_reason(*kinds: str) -> str | None:
     try:
         _ip("-n", probe, "link", "add", "v0", "type", "veth", "peer", "name", "v1")
         for kind in kinds:
-            args = {"tbf": TBF_PROBE, "netem": ["netem", "delay", "1ms"]}.get(kind, [kind])
-            proc = _tc(probe, "qdisc", "replace", "dev", "v0", "root", *args, check=False)
-            if proc.returncode != 0:
-                return f"tc qdisc {kind} is not available here: {proc.stderr.strip()}"
+            # netem is probed as `shape()` uses it, below a tbf
+            _tc(probe, "qdisc", "del", "dev", "v0", "root", check=False)
+            steps = [["root", "handle", "1:", *TBF_PROBE]]
+            if kind == "netem":
+                steps.append(["parent", "1:1", "handle", "10:", "netem", "delay", "1ms"])
+            elif kind != "tbf":
+                steps = [["root", kind]]
+            for step in steps:
+                proc = _tc(probe, "qdisc", "add", "dev", "v0", *step, check=False)
+                if proc.returncode != 0:
+                    return f"tc qdisc {kind} is not available here: {proc.stderr.strip()}"
     except NetnsError as exc:
         return f"cannot create a veth pair in a namespace: {exc}"
     finally:

@@ -3,6 +3,7 @@ is cut, and again once it is restored; the lab leaves nothing behind."""
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 import threading
@@ -173,3 +174,40 @@ def test_namespaces_of_dead_runs_are_removed(netns_ok: None) -> None:
         subprocess.run(["ip", "netns", "del", stale], capture_output=True)
     listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
     assert stale not in listed
+
+
+def test_own_shm_link_bytes_and_shape(lab: NetnsLab, tmp_path) -> None:
+    """own_shm: a /dev/shm and host name of the command's own; link_bytes counts what crosses
+    eth0; shape puts a tbf on both ends of the host's link."""
+    import os
+
+    from tests.netns import own_shm, tc_unavailable_reason
+
+    if shutil.which("unshare") is None:
+        pytest.skip("unshare (util-linux) is not installed")
+    a, b = lab.add_host("a"), lab.add_host("b")
+    marker = f"dfd-own-shm-{os.getpid()}"
+    script = f"hostname; touch /dev/shm/{marker}; ls /dev/shm"
+    out = a.run(own_shm(["sh", "-c", script], hostname="elsewhere")).stdout.split()
+    assert out == ["elsewhere", marker]  # an empty tmpfs: only the file just made
+    assert not os.path.exists(f"/dev/shm/{marker}")  # and not the machine's /dev/shm
+    start_echo_server(b)
+    rx0, tx0 = a.link_bytes()
+    payload = b"x" * 50_000
+    with a.socket() as s:
+        s.settimeout(5.0)
+        s.connect((b.ip, PORT))
+        s.sendall(payload)
+        got = b""
+        while len(got) < len(payload):
+            got += s.recv(65536)
+    rx1, tx1 = a.link_bytes()
+    assert tx1 - tx0 >= len(payload) and rx1 - rx0 >= len(payload)
+    if tc_unavailable_reason("tbf") is None:
+        a.shape("1mbit")
+        assert "tbf" in a.run(["tc", "qdisc", "show", "dev", "eth0"]).stdout
+        hub = subprocess.run(
+            ["ip", "netns", "exec", lab.hub, "tc", "qdisc", "show", "dev", a.hub_port],
+            capture_output=True, text=True, check=True,
+        ).stdout  # fmt: skip
+        assert "tbf" in hub

@@ -19,6 +19,7 @@ scenario for longer and prints the same figures.
 
 from __future__ import annotations
 
+import shutil
 import signal
 import subprocess
 import sys
@@ -52,6 +53,8 @@ DELAY_MS = 50.0
 @pytest.fixture
 def lab() -> Iterator[NetnsLab]:
     reason = netns_unavailable_reason() or tc_unavailable_reason("tbf")
+    if reason is None and shutil.which("unshare") is None:
+        reason = "unshare (util-linux) is not installed"
     if reason is not None:
         pytest.skip(f"cannot build a thin-link test host: {reason}")
     with NetnsLab() as lab:
