@@ -33,6 +33,7 @@ from dfd.protocol.status import WorkerStatus, encode_status
 from dfd.worker.engine import Engine, default_envs_per_proc
 from dfd.worker.options import WorkerOptions
 from dfd.worker.transport import (
+    LocalLink,
     TransportStopError,
     WorkerTransport,
     open_host_router,
@@ -124,11 +125,11 @@ def _build_engine(cfg: RunConfig, noise: NoiseTable, opts: WorkerOptions, seed: 
 
 
 def run_worker(
-    opts: WorkerOptions, stop: threading.Event, index: int = 0, via: str | None = None
+    opts: WorkerOptions, stop: threading.Event, index: int = 0, via: LocalLink | None = None
 ) -> int:
     """One worker process's life: connect, fetch, run episodes until the run ends or `stop`.
 
-    `via` is the endpoint of the host router (`open_host_router`): the process is its client,
+    `via` is the way to the host router (`open_host_router`): the process is its client,
     and --connect, --mode and --zenoh-config are the router's business; None: connect directly.
     """
     worker_id = f"{socket.gethostname()}-{os.getpid()}-{index}"
@@ -137,7 +138,12 @@ def run_worker(
     if via is None:
         link = {"mode": opts.mode, "connect": opts.connect, "config_file": opts.zenoh_config}
     else:
-        link = {"mode": "client", "connect": (via,), "config_file": None}
+        link = {
+            "mode": "client",
+            "connect": (via.endpoint,),
+            "config_file": None,
+            "overrides": via.overrides,
+        }
     try:
         with open_worker_transport(**link, stop=stop, wait_s=opts.wait_s) as t:
             keys = _wait_for_run(t, opts, stop)
@@ -314,7 +320,7 @@ def _work(
 PARENT_CHECK_S = 1.0
 
 
-def _child_main(opts: WorkerOptions, index: int, via: str | None = None) -> None:
+def _child_main(opts: WorkerOptions, index: int, via: LocalLink | None = None) -> None:
     _setup_logging(opts.log_level)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -418,7 +424,11 @@ def _run(opts: WorkerOptions) -> int:
 
 
 def _run_procs(
-    opts: WorkerOptions, n_procs: int, via: str | None, procs: list, stopping: threading.Event
+    opts: WorkerOptions,
+    n_procs: int,
+    via: LocalLink | None,
+    procs: list,
+    stopping: threading.Event,
 ) -> int:
     """Start the N rollout processes (their handles go into `procs`, which the signal handler
     reads) and wait for them all; a signal (`stopping`) gives each 10 s to exit, then kills it."""

@@ -17,12 +17,14 @@ from __future__ import annotations
 import json
 import logging
 import os
+import secrets
 import shutil
 import tempfile
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import zenoh
@@ -204,6 +206,7 @@ def _open_session(
     multicast: bool,
     stop: threading.Event | None,
     wait_s: float,
+    overrides: Mapping[str, object] | None = None,
 ) -> zenoh.Session:
     """Open the session, retrying while the learner (or router) is unreachable.
 
@@ -219,6 +222,7 @@ def _open_session(
             config_file=config_file,
             multicast=multicast,
             connect_timeout_s=2.0,
+            overrides=overrides,
         )
         hold_blocked_puts(config)
         try:
@@ -307,11 +311,46 @@ def _watch_upstream(
             since = time.monotonic()
 
 
+@dataclass(frozen=True)
+class LocalLink:
+    """How a rollout process reaches its host router: the endpoint, and the Zenoh config
+    overrides its client session needs (local credentials, when the router has some)."""
+
+    endpoint: str
+    overrides: dict[str, object] = field(default_factory=dict)
+
+
+LOCAL_USER = "dfd-local"
+
+
+def _local_credentials(config: zenoh.Config, sock_dir: str) -> dict[str, object]:
+    """Credentials for the local hop, if the router authenticates upstream with a user name.
+
+    Zenoh applies `transport/auth/usrpwd` to every link of a session: a router that presents a
+    user and password upstream also asks its own clients for one. It is given a dictionary of one
+    fresh random pair, in the socket's 0700 directory, and the processes get that pair (through
+    the spawn pipe, never the command line); the upstream user and password stay the router's.
+    """
+    try:
+        user = json.loads(config.get_json("transport/auth/usrpwd/user"))
+    except zenoh.ZError:
+        user = None
+    if not user:
+        return {}
+    password = secrets.token_urlsafe(24)
+    path = os.path.join(sock_dir, "local-credentials.txt")
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(f"{LOCAL_USER}:{password}\n")
+    config.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(path))
+    return {"transport/auth/usrpwd/user": LOCAL_USER, "transport/auth/usrpwd/password": password}
+
+
 @contextmanager
 def open_host_router(
     *, connect: tuple[str, ...], config_file: Path | None, multicast: bool = False
-) -> Iterator[str]:
-    """Run this host's Zenoh router; yields the endpoint its rollout processes connect to.
+) -> Iterator[LocalLink]:
+    """Run this host's Zenoh router; yields how its rollout processes connect to it.
 
     The router opens at once and keeps connecting upstream in the background (and reconnects
     after a lost link), so a learner that is not up yet is waited for by the processes, as
@@ -323,6 +362,7 @@ def open_host_router(
         config = host_router_config(
             connect=connect, config_file=config_file, endpoint=endpoint, multicast=multicast
         )
+        link = LocalLink(endpoint, _local_credentials(config, sock_dir))
         session = zenoh.open(config)
         done = threading.Event()
         watch = threading.Thread(
@@ -333,7 +373,7 @@ def open_host_router(
                 "host router: %s upstream, rollout processes on %s", ",".join(connect), endpoint
             )
             watch.start()
-            yield endpoint
+            yield link
         finally:
             done.set()
             if watch.is_alive():
@@ -352,6 +392,7 @@ def open_worker_transport(
     multicast: bool = False,
     stop: threading.Event | None = None,
     wait_s: float = 0.0,
+    overrides: Mapping[str, object] | None = None,
 ) -> Iterator[WorkerTransport]:
     session = _open_session(
         mode=mode,
@@ -360,6 +401,7 @@ def open_worker_transport(
         multicast=multicast,
         stop=stop,
         wait_s=wait_s,
+        overrides=overrides,
     )
     transport = None
     try:

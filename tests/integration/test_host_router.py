@@ -62,6 +62,10 @@ def worker(tmp_path: Path, connect: str, *extra: str, name: str = "worker") -> s
     )  # fmt: skip
 
 
+def log_text(tmp_path: Path) -> str:
+    return (tmp_path / "worker.log").read_text()
+
+
 def children(pid: int) -> list[int]:
     text = Path(f"/proc/{pid}/task/{pid}/children").read_text()
     return [int(p) for p in text.split()]
@@ -151,14 +155,29 @@ def _with_tls_dir(src: Path, tls_dir: Path, dst: Path) -> Path:
     return dst
 
 
-def test_the_host_router_connects_over_mtls_under_the_learners_access_control(tmp_path):
-    """deploy/zenoh/learner-acl.json5 (mTLS, default deny) and worker-tls.json5 as shipped, paths
-    aside: the router's one link carries both processes' liveliness, status and results."""
-    tls_dir = generate_certs(tmp_path / "tls")
-    learner_cfg = _with_tls_dir(DEPLOY / "learner-acl.json5", tls_dir, tmp_path / "l.json5")
-    worker_cfg = _with_tls_dir(DEPLOY / "worker-tls.json5", tls_dir, tmp_path / "w.json5")
+@pytest.mark.parametrize("security", ["mtls-acl", "user-password"])
+def test_the_host_router_connects_with_the_shipped_secure_configs(tmp_path, security):
+    """deploy/zenoh/learner-acl.json5 (mTLS, default deny) with worker-tls.json5, and
+    learner-auth.json5 with worker-auth.json5, as shipped but for file paths: the router's one
+    link carries both processes' liveliness, status and results. With a user and password the
+    processes authenticate to the router with a pair of its own (Zenoh asks every link of a
+    session that has usrpwd set)."""
+    if security == "mtls-acl":
+        tls_dir = generate_certs(tmp_path / "tls")
+        learner_cfg = _with_tls_dir(DEPLOY / "learner-acl.json5", tls_dir, tmp_path / "l.json5")
+        worker_cfg = _with_tls_dir(DEPLOY / "worker-tls.json5", tls_dir, tmp_path / "w.json5")
+        proto = "tls"
+    else:
+        learner_cfg = tmp_path / "l.json5"
+        learner_cfg.write_text(
+            (DEPLOY / "learner-auth.json5")
+            .read_text()
+            .replace("/etc/dfd/zenoh/credentials.txt", str(DEPLOY / "credentials.example.txt"))
+        )
+        worker_cfg = DEPLOY / "worker-auth.json5"
+        proto = "tcp"
     port = free_port()
-    endpoint = f"tls/127.0.0.1:{port}"
+    endpoint = f"{proto}/127.0.0.1:{port}"
     run_dir = tmp_path / "run"
     learner = subprocess.Popen(
         cli("dfd-learner", "serve", "--env", "InvertedPendulum-v5", "--run-id", "test",
@@ -185,3 +204,5 @@ def test_the_host_router_connects_over_mtls_under_the_learners_access_control(tm
     assert len(used) == 2 and all(v > 0 for v in used.values()), used
     assert len(summary["worker_status"]) == 2
     assert summary["rejected"] == 0, summary["rejected_by_reason"]
+    sock = re.search(r"rollout processes on unixsock-stream/(\S+)", log_text(tmp_path))
+    assert sock is not None and not Path(sock.group(1)).parent.exists()
