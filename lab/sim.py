@@ -296,11 +296,7 @@ class VirtualCluster:
         lr = self.learner
         if kind == "results":
             key, results = payload
-            accepted = 0
-            for r in results:
-                accepted += lr.ingest_result(r, t)
-            if accepted:
-                lr.results_by_worker[key] += accepted
+            lr.ingest_records(key, results, t)
         elif kind == "obs":
             lr.obs_stat.merge(payload)
         else:

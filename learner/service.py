@@ -158,6 +158,11 @@ class Learner:
         except ProtocolError as exc:
             self._reject("malformed", str(exc), now)
             return
+        self.ingest_records(worker, results, now)
+
+    def ingest_records(self, worker: str | None, results: list[Result], now: float = 0.0) -> int:
+        """Take in one message's decoded records from `worker`; returns how many were taken in,
+        which (and their staleness on arrival) also count in the worker's figures."""
         accepted = staleness = 0
         for r in results:
             if self.ingest_result(r, now):
@@ -167,6 +172,7 @@ class Learner:
             if worker in self.results_by_worker or len(self.results_by_worker) < 10_000:
                 self.results_by_worker[worker] += accepted
                 self.staleness_by_worker[worker] += staleness
+        return accepted
 
     def ingest_result(self, r: Result, now: float = 0.0) -> int:
         """Validate one record and hand it to the batcher; 1 if it was taken in, else 0."""
