@@ -148,6 +148,7 @@ class Learner:
         self.last_estimate = None
         self.worker_status: dict[str, tuple[float, WorkerStatus]] = {}  # key: (when, last)
         self.results_by_worker: Counter[str] = Counter()
+        self.staleness_by_worker: Counter[str] = Counter()  # Σ (update at arrival − r.update)
         self._rlog = _RateLimitedLog()
         self._num_params = self.spec.num_params
         self._result_keys: dict[str, tuple[int, str | None]] = {}
@@ -200,10 +201,25 @@ class Learner:
         except ProtocolError as exc:
             self._reject("malformed", str(exc), now)
             return
+        self.ingest_records(worker, results, now)
+
+    def ingest_records(
+        self, worker: str | None, results: ResultColumns | list[Result], now: float = 0.0
+    ) -> int:
+        """Take in one message's decoded records from `worker`; returns how many were taken in,
+        which also count in the worker's figures, with their staleness on arrival (summed over
+        the records within the θ window: all of them but for rejected input)."""
+        if not isinstance(results, ResultColumns):
+            results = ResultColumns.from_results(results)
         accepted = self.ingest_columns(results, now)
+        if accepted:
+            age_n = self.update - results.update_n
+            staleness = int(age_n[(age_n >= 0) & (age_n <= self.opts.max_staleness)].sum())
         if worker is not None and accepted:
             if worker in self.results_by_worker or len(self.results_by_worker) < 10_000:
                 self.results_by_worker[worker] += accepted
+                self.staleness_by_worker[worker] += staleness
+        return accepted
 
     def ingest_columns(self, results: ResultColumns, now: float = 0.0) -> int:
         """`ingest_result` for each record in order, on whole arrays; returns how many were taken
@@ -326,6 +342,13 @@ class Learner:
                 "peak_rss_mib": round(s.rss / 2**20, 1),
             }
             for key, (_, s) in self.worker_status.items()
+        }
+
+    def mean_staleness_by_worker(self) -> dict[str, float]:
+        """Per worker, the mean over its accepted results of the learner's update when the result
+        arrived minus the update of the θ it was evaluated on (how far behind its θ was)."""
+        return {
+            w: round(self.staleness_by_worker[w] / n, 3) for w, n in self.results_by_worker.items()
         }
 
     def _reject(self, reason: str, msg: str, now: float, count: int = 1) -> None:
@@ -489,6 +512,7 @@ class Learner:
             "rejected": sum(self.rejected.values()),
             "rejected_by_reason": dict(self.rejected),
             "results_by_worker": dict(self.results_by_worker),
+            "mean_staleness_by_worker": self.mean_staleness_by_worker(),
             "worker_status": self.worker_table(),
             "stop_reason": stop_reason,
             "completed": self.budget_left <= 0,

@@ -23,9 +23,14 @@ class WorkerOptions:
     """Envs each process steps in lockstep with one batched forward pass (0: the default, 16, or 32
     for envs whose episodes always run to the time limit, such as HalfCheetah-v5)."""
     mode: str = "client"
-    """Zenoh session mode: client (of the learner or a router) or peer."""
+    """Zenoh session mode of a process that connects on its own (--procs 1, --host-link direct):
+    client (of the learner or a router) or peer; the host router is always a router."""
     zenoh_config: Path | None = None
     """Zenoh JSON5 config file (TLS, auth, ...); the flags above override it."""
+    host_link: str = "router"
+    """How --procs N > 1 reach --connect: router (this process runs a Zenoh router, the host's one
+    link upstream, and the rollout processes are its clients over a unix socket, so each θ crosses
+    the host's link once) or direct (every process opens its own link: N copies of each θ)."""
     seed: int | None = None
     """Seed of the worker's random state (default: fresh entropy); process i uses seed + i."""
     wait_s: float = 0.0
@@ -44,6 +49,8 @@ class WorkerOptions:
             raise WorkerOptionError(f"--envs-per-proc must be >= 0, got {self.envs_per_proc}")
         if self.mode not in ("client", "peer"):
             raise WorkerOptionError(f"--mode must be client or peer, not {self.mode!r}")
+        if self.host_link not in ("router", "direct"):
+            raise WorkerOptionError(f"--host-link must be router or direct, not {self.host_link!r}")
         if self.wait_s < 0:
             raise WorkerOptionError(f"--wait-s must be >= 0, got {self.wait_s}")
         if not self.pause_after_s > 2.0:

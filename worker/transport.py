@@ -7,17 +7,29 @@ decoding, applying deltas and checking digests happen on the worker's loop. When
 wants a keyframe (no θ yet, a gap, a digest mismatch, a new learner) the transport asks the
 learner's ``latest_theta`` queryable without waiting for the answer: the reply joins the same
 queue, and until then the worker keeps evaluating the last θ it verified.
+
+A host with several rollout processes has one link upstream: `open_host_router` runs a Zenoh
+router in the `dfd-worker` parent, connected to `--connect` with the `--zenoh-config` (TLS,
+credentials), and listening only on a unix socket in a directory of mode 0700, so that no other
+host and no other user of this one can reach it. The rollout processes are its clients; every
+message they subscribe to crosses the host's link once, whatever their number, and the router
+fans it out locally (through shared memory when Zenoh's is on).
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import os
+import secrets
+import shutil
+import tempfile
 import threading
 import time
 from collections import deque
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import zenoh
@@ -258,6 +270,7 @@ def _open_session(
     multicast: bool,
     stop: threading.Event | None,
     wait_s: float,
+    overrides: Mapping[str, object] | None = None,
 ) -> zenoh.Session:
     """Open the session, retrying while the learner (or router) is unreachable.
 
@@ -273,6 +286,7 @@ def _open_session(
             config_file=config_file,
             multicast=multicast,
             connect_timeout_s=2.0,
+            overrides=overrides,
         )
         hold_blocked_puts(config)
         try:
@@ -294,6 +308,145 @@ def _open_session(
                 time.sleep(0.5)
 
 
+HOST_ROUTER_SOCKET = "router.sock"
+LOCAL_PROTOCOL = "unixsock-stream"
+_MAX_SOCKET_PATH = 100  # sun_path holds 108 bytes on Linux, 104 on macOS
+
+
+def _socket_dir() -> str:
+    """A fresh directory of mode 0700 for the router's socket, short enough for sun_path."""
+    path = tempfile.mkdtemp(prefix="dfd-worker-")
+    if len(os.path.join(path, HOST_ROUTER_SOCKET)) > _MAX_SOCKET_PATH:
+        os.rmdir(path)
+        path = tempfile.mkdtemp(prefix="dfd-worker-", dir="/tmp")
+    return path
+
+
+def host_router_config(
+    *, connect: tuple[str, ...], config_file: Path | None, endpoint: str, multicast: bool = False
+) -> zenoh.Config:
+    """The host router's config: the worker's file and `connect` upstream, `endpoint` below.
+
+    The file's own listen endpoints are replaced by `endpoint` (a worker host serves nothing to
+    the network), its mode by "router", and gossip is off: the router talks to what it connects
+    to and to its own processes, never to other workers' routers. A file that restricts
+    `transport/link/protocols` gets the unix socket added to the list.
+    """
+    config = build_config(
+        mode="router",
+        listen=(endpoint,),
+        connect=connect,
+        config_file=config_file,
+        multicast=multicast,
+        overrides={"scouting/gossip/enabled": False},
+    )
+    protocols = json.loads(config.get_json("transport/link/protocols"))
+    if isinstance(protocols, list) and LOCAL_PROTOCOL not in protocols:
+        config.insert_json5("transport/link/protocols", json.dumps([*protocols, LOCAL_PROTOCOL]))
+    hold_blocked_puts(config)
+    return config
+
+
+UPSTREAM_WARN_S = 10.0
+
+
+def _watch_upstream(
+    session: zenoh.Session, connect: tuple[str, ...], done: threading.Event
+) -> None:
+    """Log when the router's upstream link comes and goes, and every 10 s while it is down: its
+    processes only see a learner that does not answer, and why (a refused certificate, a wrong
+    address) is in Zenoh's own log."""
+    where = ",".join(connect)
+    up, since = False, time.monotonic()
+    while not done.wait(1.0):
+        now_up = bool(list(session.info.routers_zid()) or list(session.info.peers_zid()))
+        if now_up != up:
+            if now_up:
+                log.info("host router: connected to %s", where)
+            else:
+                log.warning("host router: lost its link to %s; reconnecting", where)
+            up, since = now_up, time.monotonic()
+        elif not up and time.monotonic() - since >= UPSTREAM_WARN_S:
+            log.warning(
+                "host router: no link to %s for %.0f s (RUST_LOG=zenoh=info says why)",
+                where,
+                time.monotonic() - since,
+            )
+            since = time.monotonic()
+
+
+@dataclass(frozen=True)
+class LocalLink:
+    """How a rollout process reaches its host router: the endpoint, and the Zenoh config
+    overrides its client session needs (local credentials, when the router has some)."""
+
+    endpoint: str
+    overrides: dict[str, object] = field(default_factory=dict)
+
+
+LOCAL_USER = "dfd-local"
+
+
+def _local_credentials(config: zenoh.Config, sock_dir: str) -> dict[str, object]:
+    """Credentials for the local hop, if the router authenticates upstream with a user name.
+
+    Zenoh applies `transport/auth/usrpwd` to every link of a session: a router that presents a
+    user and password upstream also asks its own clients for one. It is given a dictionary of one
+    fresh random pair, in the socket's 0700 directory, and the processes get that pair (through
+    the spawn pipe, never the command line); the upstream user and password stay the router's.
+    """
+    try:
+        user = json.loads(config.get_json("transport/auth/usrpwd/user"))
+    except zenoh.ZError:
+        user = None
+    if not user:
+        return {}
+    password = secrets.token_urlsafe(24)
+    path = os.path.join(sock_dir, "local-credentials.txt")
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(f"{LOCAL_USER}:{password}\n")
+    config.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(path))
+    return {"transport/auth/usrpwd/user": LOCAL_USER, "transport/auth/usrpwd/password": password}
+
+
+@contextmanager
+def open_host_router(
+    *, connect: tuple[str, ...], config_file: Path | None, multicast: bool = False
+) -> Iterator[LocalLink]:
+    """Run this host's Zenoh router; yields how its rollout processes connect to it.
+
+    The router opens at once and keeps connecting upstream in the background (and reconnects
+    after a lost link), so a learner that is not up yet is waited for by the processes, as
+    without it. The socket's directory is removed on the way out.
+    """
+    sock_dir = _socket_dir()
+    endpoint = f"{LOCAL_PROTOCOL}/{os.path.join(sock_dir, HOST_ROUTER_SOCKET)}"
+    try:
+        config = host_router_config(
+            connect=connect, config_file=config_file, endpoint=endpoint, multicast=multicast
+        )
+        link = LocalLink(endpoint, _local_credentials(config, sock_dir))
+        session = zenoh.open(config)
+        done = threading.Event()
+        watch = threading.Thread(
+            target=_watch_upstream, args=(session, connect, done), name="host-router", daemon=True
+        )
+        try:
+            log.info(
+                "host router: %s upstream, rollout processes on %s", ",".join(connect), endpoint
+            )
+            watch.start()
+            yield link
+        finally:
+            done.set()
+            if watch.is_alive():
+                watch.join(timeout=2.0)
+            session.close()
+    finally:
+        shutil.rmtree(sock_dir, ignore_errors=True)
+
+
 @contextmanager
 def open_worker_transport(
     *,
@@ -303,6 +456,7 @@ def open_worker_transport(
     multicast: bool = False,
     stop: threading.Event | None = None,
     wait_s: float = 0.0,
+    overrides: Mapping[str, object] | None = None,
 ) -> Iterator[WorkerTransport]:
     session = _open_session(
         mode=mode,
@@ -311,6 +465,7 @@ def open_worker_transport(
         multicast=multicast,
         stop=stop,
         wait_s=wait_s,
+        overrides=overrides,
     )
     transport = None
     try:
