@@ -253,6 +253,13 @@ class Observer:
                 return decode_run_config(reply.ok.payload.to_bytes()).incarnation
         return None
 
+    def wait_incarnation(self, timeout: float) -> int | None:
+        """The learner's incarnation, asked until it answers or `timeout` seconds have passed."""
+        deadline = time.monotonic() + timeout
+        while (inc := self.incarnation()) is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+        return inc
+
     def since(self, t: float, incarnation: int) -> list[tuple[float, int, str, bytes]]:
         with self.lock:
             return [m for m in self.messages if m[0] >= t and m[1] == incarnation]

@@ -89,7 +89,7 @@ def run_churn(tmp_path: Path, kills: int = 8, workers: int = 3, seed: int = 0) -
         for _ in range(workers):
             start()
         assert wait_for(lambda: _last_update(run_dir) >= 3, timeout=WAIT_S), "no updates"
-        incarnation = observer.incarnation(timeout=10.0)
+        incarnation = observer.wait_incarnation(timeout=WAIT_S)
         assert incarnation is not None, "the learner's config queryable never answered"
         t_churn = time.monotonic()
         updates_at_churn_start = _last_update(run_dir)

@@ -98,7 +98,7 @@ def test_serve_with_local_workers_and_a_late_worker(tmp_path):
             timeout=WAIT_S,
         ), "no updates"
         observer = Observer(port, Keys("run"))  # the run id: the run dir's name
-        incarnation = observer.incarnation(timeout=10.0)
+        incarnation = observer.wait_incarnation(timeout=WAIT_S)
         assert incarnation is not None, "the learner's config queryable never answered"
         # a worker that joins later needs nothing but the address (run id discovered)
         late = subprocess.Popen(
