@@ -12,6 +12,7 @@ import pytest
 import tomllib
 
 from dfd.protocol.keys import Keys
+from dfd.worker.engine import DEFAULT_ENVS_PER_PROC
 from tests.integration.helpers import (
     SMALL_NOISE,
     Observer,
@@ -172,7 +173,8 @@ def test_serve_with_local_workers_and_a_late_worker(tmp_path):
     # waited for their reports; the late one's may not have been sent yet)
     status = summary["worker_status"]
     assert set(status) <= set(summary["results_by_worker"]), status
-    local = [w for w in status.values() if w["envs"] == 16]  # the late one: --envs-per-proc 2
+    # the local ones run the worker's default; the late one: --envs-per-proc 2
+    local = [w for w in status.values() if w["envs"] == DEFAULT_ENVS_PER_PROC]
     assert len(local) == 2, status
     assert all(0.0 <= w["busy"] <= 1.0 and w["peak_rss_mib"] > 20 for w in status.values())
     assert all(w["env_steps"] > 0 and w["episodes"] > 0 for w in status.values())
