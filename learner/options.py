@@ -95,8 +95,8 @@ class LearnerOptions:
     """Write the checkpoint every this many updates, at most every 2 s (and at exit)."""
     obs_clip: float = 5.0
     """Standardized observations are clipped to ±this."""
-    keyframe_every: int = 500
-    """θ goes out in full every this many updates, as sign deltas between (1: always in full)."""
+    keyframe_every: int = 1
+    """θ in full every this many updates, sign deltas between (1: always; 500 for a thin link)."""
     progress: str = "auto"
     """Progress display: auto (a bar on a terminal), bar, or log (plain lines)."""
     started_at: float = field(default_factory=time.time, compare=False)

@@ -44,6 +44,7 @@ TRAIN = {
     "eval_every": 2,
     "eval_episodes": 4,
     "seed": 3,
+    "keyframe_every": 500,  # deltas between keyframes (the default sends every θ in full)
 }
 
 
