@@ -16,7 +16,6 @@ from dfd.learner.estimators import estimate
 from dfd.learner.optim import make_optimizer
 from dfd.learner.options import LearnerOptions, OptionError
 from dfd.learner.service import STATUS_FRESH_S, Learner
-from dfd.protocol.delta import DEFAULT_CHUNK, apply_delta, quantize_delta
 from dfd.protocol.keys import Keys
 from dfd.protocol.records import Result
 from dfd.protocol.status import WorkerStatus, encode_status
@@ -83,7 +82,6 @@ def test_a_number_is_the_papers_fixed_batch_whatever_workers_report() -> None:
     window = ThetaWindow(lr.opts.max_staleness)
     window.push(0, lr.theta)
     theta = lr.theta.copy()
-    target = theta.copy()  # Adam's θ; the learner's θ follows it by sign deltas
     opt = make_optimizer("adam", lr.spec.num_params, lr.opts.lr)
     rng = np.random.default_rng(1)
     for u in range(6):
@@ -100,9 +98,7 @@ def test_a_number_is_the_papers_fixed_batch_whatever_workers_report() -> None:
         est = estimate(
             "dfd", batch, theta_u=theta, update=u, window=window, noise=lr.noise, sigma=0.02
         )
-        target = (target.astype(np.float64) + opt.step(est.grad)).astype(np.float32)
-        scales, signs = quantize_delta(target, theta, DEFAULT_CHUNK)
-        theta = apply_delta(theta, scales, signs, DEFAULT_CHUNK)
+        theta = (theta.astype(np.float64) + opt.step(est.grad)).astype(np.float32)
         window.push(u + 1, theta)
         assert np.array_equal(lr.theta, theta)
 
