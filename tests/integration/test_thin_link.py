@@ -48,6 +48,10 @@ PORT = 7447  # inside the lab's own namespaces
 PROXY_PORT = 7448
 RATE = "1mbit"
 DELAY_MS = 50.0
+KEYFRAME_EVERY = 500
+"""θ as sign deltas between keyframes, what a thin link is run with (every θ in full, the default,
+is ~18.5 KB per update: at 1 Mbit/s the link then queues θ behind θ, and the end-of-run message
+behind them)."""
 
 
 @pytest.fixture
@@ -103,7 +107,7 @@ def run_thin_link(
         server,
         cli("dfd-learner", "serve", "--env", ENV, "--run-id", RUN_ID, "--run-dir", str(run_dir),
             "--listen", endpoint, "--noise-size", str(SMALL_NOISE), "--total-timesteps", "1e12",
-            "--progress", "log"),
+            "--progress", "log", "--keyframe-every", str(KEYFRAME_EVERY)),
         "learner",
     )  # fmt: skip
     thin_connect = endpoint
@@ -123,7 +127,7 @@ def run_thin_link(
     rows1, (rx1, _), t1 = _rows(run_dir), thin.link_bytes(), time.monotonic()
     learner.send_signal(signal.SIGINT)
     code = learner.wait(timeout=60)
-    worker_codes = {name: p.wait(timeout=30) for name, p in workers.items()}
+    worker_codes = {name: p.wait(timeout=120) for name, p in workers.items()}
     summary = read_summary(run_dir)
     updates = rows1[-1]["update"] - rows0[-1]["update"]
     used, stale = summary["results_by_worker"], summary["mean_staleness_by_worker"]
