@@ -118,8 +118,13 @@ def serve(
     raise typer.Exit(run_service(opts))
 
 
+_SIM_ONLY = ("workers", "speed_spread", "latency_ms", "cost", "calibrate", "max_virtual_s")
+"""`simulate`'s own options; every other one of its options is a LearnerOptions field."""
+
+
 @app.command()
 def simulate(
+    ctx: typer.Context,
     env: Annotated[str, _opt("env")] = _D.env,
     method: Annotated[str, _opt("method")] = _D.method,
     seed: Annotated[int, _opt("seed")] = _D.seed,
@@ -174,34 +179,8 @@ def simulate(
     import json
 
     try:
-        opts = build_options(
-            {
-                "env": env,
-                "method": method,
-                "seed": seed,
-                "total_timesteps": total_timesteps,
-                "batch_size": batch_size,
-                "batch_per_env": batch_per_env,
-                "batch_min": batch_min,
-                "sigma": sigma,
-                "reference": reference,
-                "lr": lr,
-                "optimizer": optimizer,
-                "max_staleness": max_staleness,
-                "policy": policy,
-                "hidden": hidden,
-                "init": init,
-                "eval_episodes": eval_episodes,
-                "eval_every": eval_every,
-                "run_dir": run_dir,
-                "noise_size": noise_size,
-                "noise_seed": noise_seed,
-                "obs_clip": obs_clip,
-                "keyframe_every": keyframe_every,
-                "envs_per_worker": envs_per_worker,
-                "progress": "log",
-            }
-        )
+        values = {k: v for k, v in ctx.params.items() if k not in _SIM_ONLY}
+        opts = build_options({**values, "progress": "log"})
         opts.validate()
         opts.check_env()
         if workers < 1:
