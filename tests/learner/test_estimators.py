@@ -16,6 +16,12 @@ from dfd.protocol.records import Result, ResultColumns
 SIGMA = 0.02
 
 
+def assert_matches(got: np.ndarray, want: np.ndarray) -> None:
+    """The estimator's passes over ε are float32 (the table's type); an explicit float64 λ_i
+    reference agrees to within float32 rounding of the largest component."""
+    np.testing.assert_allclose(got, want, rtol=0, atol=2e-6 * np.abs(want).max())
+
+
 @pytest.fixture(scope="module")
 def noise() -> NoiseTable:
     return NoiseTable.in_memory(11, 2**16)
@@ -162,7 +168,7 @@ def test_matches_per_sample_reference(
     est = run(method, results, thetas, noise)
 
     want = reference(method, results, thetas, len(thetas) - 1, noise, SIGMA)
-    np.testing.assert_allclose(est.grad, want, rtol=1e-10, atol=1e-12 * np.abs(want).max())
+    assert_matches(est.grad, want)
     assert est.grad.dtype == np.float64 and est.grad.shape == (d,)
     u = len(thetas) - 1
     used = [r for r in results if method == "dfd" or r.update == u]
@@ -195,11 +201,10 @@ def test_per_result_diagnostics_are_explicit_lambda(method: str, noise: NoiseTab
         lams.append(SIGMA * sign * noise.get(offset, d).astype(np.float64) - nu)
         lam = lams[-1]
         i = len(lams) - 1
-        np.testing.assert_allclose(est.lambda_sq_n[i], lam @ lam, rtol=1e-12)
-        np.testing.assert_allclose(est.lambda_dot_nu_n[i], lam @ nu, rtol=1e-9, atol=1e-15)
-    np.testing.assert_allclose(
-        est.grad, (est.weights_n @ np.array(lams)) / len(used), rtol=1e-10, atol=1e-14
-    )
+        np.testing.assert_allclose(est.lambda_sq_n[i], lam @ lam, rtol=2e-6)
+        scale = np.abs(lam).sum() * np.abs(nu).max()  # |λ·ν| ≤ this: float32 rounds on it
+        np.testing.assert_allclose(est.lambda_dot_nu_n[i], lam @ nu, rtol=0, atol=2e-6 * scale)
+    assert_matches(est.grad, (est.weights_n @ np.array(lams)) / len(used))
 
 
 def test_reference_reward_rule_at_the_20_percent_boundary(noise: NoiseTable) -> None:
@@ -219,7 +224,7 @@ def test_reference_reward_rule_at_the_20_percent_boundary(noise: NoiseTable) -> 
         want = standardized[:n_current].mean() if from_current else 0.0
         assert est.r_ref == pytest.approx(want, abs=1e-12)
         want_g = reference_fd("dfd", results, thetas, u, noise, SIGMA)
-        np.testing.assert_allclose(est.grad, want_g, rtol=1e-10)
+        assert_matches(est.grad, want_g)
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -432,7 +437,7 @@ def test_cohort_reference_matches_per_sample_reference(noise: NoiseTable) -> Non
         reference="cohort",
     )
     want = reference_cohort(results, thetas, u, noise, SIGMA)
-    np.testing.assert_allclose(est.grad, want, rtol=1e-10, atol=1e-12 * np.abs(want).max())
+    assert_matches(est.grad, want)
     assert not est.r_ref_from_current and est.r_ref == 0.0
 
 
@@ -464,7 +469,7 @@ def test_cohort_reference_ignores_a_reward_offset_per_cohort(noise: NoiseTable) 
 
     plain, moved = grad(base, "cohort"), grad(shifted, "cohort")
     scale = moved.reward_std / plain.reward_std  # standardization divides by the batch's std
-    np.testing.assert_allclose(moved.grad * scale, plain.grad, rtol=1e-9, atol=1e-12)
+    assert_matches(moved.grad * scale, plain.grad)
     # the paper's reference gives the offsets a pull along θ_{u−k} − θ_u
     p_plain, p_moved = grad(base, "paper"), grad(shifted, "paper")
     back = (thetas[u - 2] - thetas[u]).astype(np.float64)
@@ -546,3 +551,39 @@ def test_columns_and_gathered_noise_are_bit_identical(
         with pytest.raises(ValueError) as got:
             run(method, ResultColumns.from_results(batch), thetas, noise)
         assert str(got.value) == str(want.value)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_reward_shift_is_the_estimate_of_rewards_minus_shift_per_step(
+    method: str, noise: NoiseTable
+) -> None:
+    """--reward-shift s estimates from R − s × length: the same as handing it those rewards."""
+    d = 19
+    rng = np.random.default_rng(21)
+    thetas = theta_history(rng, d, updates=3, step=0.3)
+    u = len(thetas) - 1
+    w = rng.normal(size=d)
+    base = perturbed_results(rng, noise, thetas, [0] * 30 + [1] * 10, lambda a: float(w @ a))
+    rewritten = [Result(r.reward - 1.5 * r.length, r.seed, r.length, r.update) for r in base]
+
+    def est(results, shift):
+        return estimate(
+            method,
+            results,
+            theta_u=thetas[u],
+            update=u,
+            window=window_of(thetas),
+            noise=noise,
+            sigma=SIGMA,
+            reward_shift=shift,
+        )
+
+    shifted, by_hand = est(base, 1.5), est(rewritten, 0.0)
+    np.testing.assert_allclose(shifted.grad, by_hand.grad, rtol=1e-12, atol=1e-15)
+    assert shifted.reward_mean == pytest.approx(by_hand.reward_mean)
+    columns = ResultColumns.from_results(base)
+    np.testing.assert_allclose(est(columns, 1.5).grad, by_hand.grad, rtol=1e-12, atol=1e-15)
+    # lengths differ per result, so the shift changes the estimate (it is not a constant offset)
+    assert not np.allclose(shifted.grad, est(base, 0.0).grad)
+    with pytest.raises(ValueError, match="reward_shift"):
+        est(base, float("nan"))
