@@ -51,6 +51,8 @@ class LearnerOptions:
     """Perturbation scale σ: workers evaluate θ + σε."""
     reference: str = "auto"
     """dfd's baseline for R̃_i: paper (R̃_ref), cohort (same-θ_{u_i} mean), adaptive or auto."""
+    reward_shift: float = 0.0
+    """Subtracted per env step from training rewards (R − shift × length; eval returns unchanged)."""
     lr: float = 0.01
     """Learning rate of the optimizer."""
     optimizer: str = "adam"
@@ -176,6 +178,10 @@ class LearnerOptions:
         need(self.mode in ("peer", "client"), f"--mode must be peer or client, not {self.mode!r}")
         need(self.progress in ("auto", "bar", "log"), "--progress must be auto, bar or log")
         need(self.sigma > 0 and self.sigma < float("inf"), f"--sigma must be > 0, got {self.sigma}")
+        need(
+            abs(self.reward_shift) < float("inf"),
+            f"--reward-shift must be finite, got {self.reward_shift}",
+        )
         need(self.lr > 0 and self.lr < float("inf"), f"--lr must be > 0, got {self.lr}")
         need(
             self.batch_auto

@@ -371,6 +371,7 @@ class Learner:
             noise=self.noise,
             sigma=self.opts.sigma,
             reference=self.opts.resolved_reference,
+            reward_shift=self.opts.reward_shift,
         )
         # Before θ_{u+1} enters the window, which evicts the θ of results max_staleness old.
         diagnostics = batch_diagnostics(batch, est, self.window, self.update, self.opts.sigma)
