@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import functools
 import inspect
 import re
 import time
@@ -51,8 +52,9 @@ class LearnerOptions:
     """Perturbation scale σ: workers evaluate θ + σε."""
     reference: str = "auto"
     """dfd's baseline for R̃_i: paper (R̃_ref), cohort (same-θ_{u_i} mean), adaptive or auto."""
-    reward_shift: float = 0.0
-    """Subtracted per env step from training rewards (R − shift × length; eval returns unchanged)."""
+    reward_shift: float | str = 0.0
+    """Subtracted per env step from training rewards (R − shift × length; eval returns unchanged),
+    or auto: the env's alive bonus (Hopper-v5 1, Humanoid-v5 5) with --batch-size auto, else 0."""
     lr: float = 0.01
     """Learning rate of the optimizer."""
     optimizer: str = "adam"
@@ -133,6 +135,14 @@ class LearnerOptions:
         return "adaptive" if self.batch_auto else "paper"
 
     @property
+    def resolved_reward_shift(self) -> float:
+        """The shift the estimator applies: the number given, or for auto the env's per-step
+        alive bonus under --batch-size auto and 0 (the paper's rewards) with a number."""
+        if self.reward_shift != "auto":
+            return float(self.reward_shift)
+        return env_alive_bonus(self.env) if self.batch_auto else 0.0
+
+    @property
     def initial_batch_size(self) -> int:
         """N of the first update: the number given, or --batch-min for auto."""
         return self.batch_min if self.batch_auto else int(self.batch_size)
@@ -179,8 +189,13 @@ class LearnerOptions:
         need(self.progress in ("auto", "bar", "log"), "--progress must be auto, bar or log")
         need(self.sigma > 0 and self.sigma < float("inf"), f"--sigma must be > 0, got {self.sigma}")
         need(
-            abs(self.reward_shift) < float("inf"),
-            f"--reward-shift must be finite, got {self.reward_shift}",
+            self.reward_shift == "auto"
+            or (
+                isinstance(self.reward_shift, (int, float))
+                and not isinstance(self.reward_shift, bool)
+                and abs(self.reward_shift) < float("inf")
+            ),
+            f"--reward-shift must be a finite number or auto, got {self.reward_shift!r}",
         )
         need(self.lr > 0 and self.lr < float("inf"), f"--lr must be > 0, got {self.lr}")
         need(
@@ -331,6 +346,44 @@ def parse_count(text: str | int) -> int:
     if value != value or value in (float("inf"), float("-inf")) or value != int(value):
         raise OptionError(f"not a whole count: {text!r}")
     return int(value)
+
+
+def parse_reward_shift(text: str | float) -> float | str:
+    """--reward-shift: "auto" or a number."""
+    if isinstance(text, (int, float)) and not isinstance(text, bool):
+        return float(text)
+    s = str(text).strip().lower()
+    if s == "auto":
+        return "auto"
+    try:
+        return float(s)
+    except ValueError:
+        raise OptionError(f"--reward-shift must be a number or auto, got {text!r}") from None
+
+
+@functools.lru_cache(maxsize=None)
+def env_alive_bonus(env_id: str) -> float:
+    """The reward a gymnasium env pays per step for staying alive: the MuJoCo locomotion envs'
+    ``healthy_reward`` (Hopper-, Walker2d-, Ant-v5 1.0, Humanoid-v5 5.0); 0 for envs without one
+    (HalfCheetah, Swimmer, InvertedPendulum, anything unknown).
+
+    With early termination that bonus makes return grow with episode length, so a policy that
+    stands still scores ~1000 on Hopper-v5 and the first improvements are all "survive longer";
+    ARS (Mania et al. 2018) subtracts it during training (its `shift`) for the same reason.
+    """
+    import gymnasium as gym
+
+    try:
+        env = gym.make(env_id)
+    except Exception:  # an unknown id is reported by check_env; nothing to shift here
+        return 0.0
+    try:
+        bonus = getattr(env.unwrapped, "_healthy_reward", None)
+        if isinstance(bonus, (int, float)) and not isinstance(bonus, bool) and bonus == bonus:
+            return float(bonus)
+        return 0.0
+    finally:
+        env.close()
 
 
 def parse_batch_size(text: str | int) -> int | str:
