@@ -134,6 +134,7 @@ class Learner:
         self._delta: tuple[int, np.ndarray, np.ndarray] | None = (
             None  # (base update, scales, signs)
         )
+        self.reward_shift = o.resolved_reward_shift
         self.window = ThetaWindow(o.max_staleness)
         self.window.push(self.update, self.theta)
         self.batcher = Batcher(o.initial_batch_size, o.max_staleness, o.method)
@@ -371,7 +372,7 @@ class Learner:
             noise=self.noise,
             sigma=self.opts.sigma,
             reference=self.opts.resolved_reference,
-            reward_shift=self.opts.reward_shift,
+            reward_shift=self.reward_shift,
         )
         # Before θ_{u+1} enters the window, which evicts the θ of results max_staleness old.
         diagnostics = batch_diagnostics(batch, est, self.window, self.update, self.opts.sigma)
@@ -392,15 +393,17 @@ class Learner:
                 self.obs_stat.std.astype(np.float32),
             )
         self.update_timesteps[self.update] = self.batcher.budget_timesteps
-        for u in [u for u in self.update_timesteps if u < self.update - 10_000]:
-            del self.update_timesteps[u]
+        # Keys go in in update order (also after a restore), so the oldest is the first.
+        cutoff = self.update - 10_000
+        while (oldest := next(iter(self.update_timesteps))) < cutoff:
+            del self.update_timesteps[oldest]
         self.last_estimate = est
         return {
             "batch_size": len(batch),
             **diagnostics,
-            "theta_lag_rms": float(
-                np.sqrt(np.mean(np.square(target - self.theta, dtype=np.float64)))
-            ),
+            "theta_lag_rms": 0.0
+            if target is self.theta
+            else float(np.sqrt(np.mean(np.square(target - self.theta, dtype=np.float64)))),
         }
 
     def eval_quota(self, workers: int) -> int:
@@ -509,6 +512,7 @@ class Learner:
             "wall_s": round(wall_s, 3),
             "env_steps_per_s": timesteps / wall_s if wall_s > 0 else 0.0,
             "final_eval_return": self.final_eval_return(),
+            "reward_shift": self.reward_shift,
             "discarded": self.batcher.discarded_total,
             "rejected": sum(self.rejected.values()),
             "rejected_by_reason": dict(self.rejected),
@@ -600,7 +604,8 @@ class Learner:
                 self.rejected[k[len("rejected_") :]] = int(v)
         extra = json.loads(state.config) if state.config else {}
         self.eval_history = [tuple(x) for x in extra.get("eval_history", [])]
-        self.update_timesteps = {int(k): v for k, v in extra.get("update_timesteps", {}).items()}
+        saved = extra.get("update_timesteps", {})
+        self.update_timesteps = {u: saved[str(u)] for u in sorted(map(int, saved))}
         if "obs_snapshot" in extra:
             m, s = extra["obs_snapshot"]
             self.obs_snapshot = (np.array(m, np.float32), np.array(s, np.float32))
