@@ -52,9 +52,9 @@ class LearnerOptions:
     """Perturbation scale σ: workers evaluate θ + σε."""
     reference: str = "auto"
     """dfd's baseline for R̃_i: paper (R̃_ref), cohort (same-θ_{u_i} mean), adaptive or auto."""
-    reward_shift: float | str = 0.0
-    """Subtracted per env step from training rewards (R − shift × length; eval returns unchanged),
-    or auto: the env's alive bonus (Hopper-v5 1, Humanoid-v5 5) with --batch-size auto, else 0."""
+    reward_shift: float | str = "auto"
+    """Subtracted per env step from training rewards (R − shift × length; eval returns unchanged);
+    auto: the env's alive bonus (Hopper-v5 1, Humanoid-v5 5) with --batch-size auto, else 0."""
     lr: float = 0.01
     """Learning rate of the optimizer."""
     optimizer: str = "adam"

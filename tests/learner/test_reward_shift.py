@@ -66,7 +66,6 @@ def test_the_learner_steps_on_shifted_rewards(batch_size, shift: float) -> None:
         hidden=(8,),
         batch_size=batch_size,
         batch_min=12,
-        reward_shift="auto",
     ).validate()
     lr = Learner.create(opts, 11, 3, 1000)
     assert lr.reward_shift == shift
