@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import secrets
 import signal
@@ -37,6 +38,8 @@ import sys
 import threading
 import time
 from collections import Counter
+from collections.abc import Sequence
+from itertools import chain
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -62,7 +65,14 @@ from dfd.protocol.keys import Keys, parse_results_key_worker
 from dfd.protocol.noise import NoiseTable
 from dfd.protocol.normalizer import RunningStat, decode_obs_delta
 from dfd.protocol.policy import PolicySpec
-from dfd.protocol.records import Result, ResultColumns, decode_result_columns, split_seed
+from dfd.protocol.records import (
+    Result,
+    ResultColumns,
+    columns_from_fields,
+    decode_result_columns,
+    result_fields,
+    split_seed,
+)
 from dfd.protocol.runconfig import RunConfig, encode_run_config
 from dfd.protocol.status import WorkerStatus, decode_status
 
@@ -179,14 +189,16 @@ class Learner:
     def budget_left(self) -> int:
         return self.opts.total_timesteps - self.batcher.budget_timesteps
 
-    def ingest_results(self, key: str, payload: bytes, now: float = 0.0) -> None:
+    def _results_sender(self, key: str, now: float) -> tuple[bool, str | None]:
+        """(whether results on `key` are for this learner, the worker id the key names);
+        a bad key or another incarnation is rejected and counted here."""
         parsed = self._result_keys.get(key)
         if parsed is None:
             try:
                 parsed = parse_results_key_worker(key)
             except ProtocolError as exc:
                 self._reject("bad_key", str(exc), now)
-                return
+                return False, None
             if len(self._result_keys) < MAX_RESULT_KEYS:
                 self._result_keys[key] = parsed
         incarnation, worker = parsed
@@ -196,6 +208,12 @@ class Learner:
                 f"results for incarnation {incarnation}, this learner is {self.incarnation}",
                 now,
             )
+            return False, None
+        return True, worker
+
+    def ingest_results(self, key: str, payload: bytes, now: float = 0.0) -> None:
+        ours, worker = self._results_sender(key, now)
+        if not ours:
             return
         try:
             results = decode_result_columns(payload)
@@ -203,6 +221,80 @@ class Learner:
             self._reject("malformed", str(exc), now)
             return
         self.ingest_records(worker, results, now)
+
+    def ingest_result_messages(self, messages: Sequence[tuple[str, bytes]], now: float = 0.0) -> None:
+        """`ingest_results` for each (key, payload) in order, with the records of consecutive
+        well-typed batches laid end to end and taken in as one block of columns.
+
+        Workers send a message per episode or per lockstep step, often of one to four records,
+        and what a message costs one at a time is a dozen array reductions whatever its size; a
+        block costs them once. Same verdicts, counters, pending results, evaluations and
+        per-worker figures as one message at a time (tests/learner/test_ingest.py). A block
+        with an invalid value anywhere is taken in message by message, so that message alone
+        is rejected, as before.
+        """
+        block: list[tuple[str | None, bytes, tuple]] = []
+        for key, payload in messages:
+            ours, worker = self._results_sender(key, now)
+            if not ours:
+                continue
+            fields = result_fields(payload)
+            if fields is None:  # a bare record, other types, bytes that do not unpack
+                self._ingest_block(block, now)
+                block = []
+                try:
+                    results = decode_result_columns(payload)
+                except ProtocolError as exc:
+                    self._reject("malformed", str(exc), now)
+                    continue
+                self.ingest_records(worker, results, now)
+            else:
+                block.append((worker, payload, fields))
+        self._ingest_block(block, now)
+
+    def _ingest_block(self, block: list[tuple[str | None, bytes, tuple]], now: float) -> None:
+        if not block:
+            return
+        if len(block) == 1:
+            worker, payload, fields = block[0]
+            results = columns_from_fields(*fields)
+            if results is None:
+                self._ingest_one_by_one(block, now)
+            else:
+                self.ingest_records(worker, results, now)
+            return
+        sizes = [len(f[0]) for _, _, f in block]
+        results = columns_from_fields(
+            *(list(chain.from_iterable(f[j] for _, _, f in block)) for j in range(4))
+        )
+        if results is None:  # an invalid value somewhere: find it message by message
+            self._ingest_one_by_one(block, now)
+            return
+        taken = self._take_in(results, now)
+        if taken is None or taken.any():
+            message_n = np.repeat(np.arange(len(block)), sizes)
+            age_n = self.update - results.update_n
+            window = (age_n >= 0) & (age_n <= self.opts.max_staleness)
+            stale_sums = np.bincount(message_n, weights=np.where(window, age_n, 0), minlength=len(block))
+            accepted_n = (
+                np.array(sizes)
+                if taken is None
+                else np.bincount(message_n[taken], minlength=len(block))
+            )
+            for (worker, _, _), accepted, stale in zip(
+                block, accepted_n.tolist(), stale_sums.tolist(), strict=True
+            ):
+                if worker is not None and accepted:
+                    self._count_worker(worker, accepted, int(stale))
+
+    def _ingest_one_by_one(self, block: list[tuple[str | None, bytes, tuple]], now: float) -> None:
+        for worker, payload, _ in block:
+            try:
+                results = decode_result_columns(payload)
+            except ProtocolError as exc:
+                self._reject("malformed", str(exc), now)
+                continue
+            self.ingest_records(worker, results, now)
 
     def ingest_records(
         self, worker: str | None, results: ResultColumns | list[Result], now: float = 0.0
@@ -213,20 +305,28 @@ class Learner:
         if not isinstance(results, ResultColumns):
             results = ResultColumns.from_results(results)
         accepted = self.ingest_columns(results, now)
-        if accepted:
+        if worker is not None and accepted:
             age_n = self.update - results.update_n
             staleness = int(age_n[(age_n >= 0) & (age_n <= self.opts.max_staleness)].sum())
-        if worker is not None and accepted:
-            if worker in self.results_by_worker or len(self.results_by_worker) < 10_000:
-                self.results_by_worker[worker] += accepted
-                self.staleness_by_worker[worker] += staleness
+            self._count_worker(worker, accepted, staleness)
         return accepted
+
+    def _count_worker(self, worker: str, accepted: int, staleness: int) -> None:
+        if worker in self.results_by_worker or len(self.results_by_worker) < 10_000:
+            self.results_by_worker[worker] += accepted
+            self.staleness_by_worker[worker] += staleness
 
     def ingest_columns(self, results: ResultColumns, now: float = 0.0) -> int:
         """`ingest_result` for each record in order, on whole arrays; returns how many were taken
         in. Same verdicts, counters and pending results as one record at a time."""
+        taken = self._take_in(results, now)
+        return len(results) if taken is None else int(taken.sum())
+
+    def _take_in(self, results: ResultColumns, now: float) -> np.ndarray | None:
+        """`ingest_columns`' work: None when every record was taken in, else the mask of those
+        that were (every verdict but a rejection, a future update or too stale)."""
         if not len(results):
-            return 0
+            return np.zeros(0, bool)
         keep = None  # all kept; the masks are built only for a message with a bad record
         length_n, seed_n = results.length_n, results.seed_n
         if self.max_episode_steps is not None and int(length_n.max()) > self.max_episode_steps:
@@ -249,10 +349,10 @@ class Learner:
         if keep is not None:
             results = results.select(keep)
         if not len(results):
-            return 0
+            return keep
         code = self.batcher.add_columns(results, self.update)
         if not code.any():  # all accepted
-            return len(results)
+            return keep
         counts = np.bincount(code, minlength=len(VERDICTS))
         future, stale = int(counts[_FUTURE]), int(counts[_STALE])
         if future:
@@ -263,7 +363,14 @@ class Learner:
         if counts[_EVALUATION]:
             for i in np.flatnonzero(code == _EVALUATION).tolist():
                 self.evals.add(results[i])
-        return len(results) - future - stale
+        if not (future or stale):
+            return keep
+        taken = (code != _FUTURE) & (code != _STALE)
+        if keep is None:
+            return taken
+        keep = keep.copy()
+        keep[keep] = taken
+        return keep
 
     def ingest_result(self, r: Result, now: float = 0.0) -> int:
         """Validate one record and hand it to the batcher; 1 if it was taken in, else 0."""
@@ -317,6 +424,10 @@ class Learner:
                     even=self.opts.method == "es",
                 )
             )
+            if self.opts.lr_scale == "sqrt":
+                self.optimizer.lr = self.opts.lr * math.sqrt(
+                    self.batcher.batch_size / self.opts.batch_min
+                )
 
     def envs_in_flight(self, now: float) -> int:
         """Envs the workers that reported in the last STATUS_FRESH_S step in lockstep, in all."""
@@ -400,6 +511,7 @@ class Learner:
         self.last_estimate = est
         return {
             "batch_size": len(batch),
+            "lr": self.optimizer.lr,
             **diagnostics,
             "theta_lag_rms": 0.0
             if target is self.theta
@@ -776,13 +888,20 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
         while not stop.event.is_set():
             now = time.monotonic()
             msgs = transport.inbox.drain(timeout=0.05)
+            results: list[tuple[str, bytes]] = []  # a run of result messages, taken in at once
             for m in msgs:
                 if m.kind == RESULTS:
-                    learner.ingest_results(m.key, m.payload, now)
-                elif m.kind == OBS:
+                    results.append((m.key, m.payload))
+                    continue
+                if results:
+                    learner.ingest_result_messages(results, now)
+                    results = []
+                if m.kind == OBS:
                     learner.ingest_obs(m.payload, now)
                 else:
                     learner.ingest_status(m.key, m.payload, now)
+            if results:
+                learner.ingest_result_messages(results, now)
             for reason, n in transport.inbox.dropped().items():
                 learner.rejected[reason] = n
             for u, mean, _n in learner.completed_evals():

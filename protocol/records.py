@@ -56,11 +56,13 @@ __all__ = [
     "MAX_RECORD_BYTES",
     "Result",
     "ResultColumns",
+    "columns_from_fields",
     "decode_result",
     "decode_result_columns",
     "decode_results",
     "encode_result",
     "encode_results",
+    "result_fields",
     "signed_seed",
     "split_seed",
 ]
@@ -306,17 +308,11 @@ _FLOAT_ONLY = {float}
 _SEED_TYPES = {int, type(None)}
 
 
-def _fast_columns(
-    rewards: tuple, seeds: tuple, lengths: tuple, updates: tuple
+def columns_from_fields(
+    rewards: Sequence, seeds: Sequence, lengths: Sequence, updates: Sequence
 ) -> ResultColumns | None:
-    """The columns of records whose fields have the common types and ranges, else None."""
-    if not (
-        set(map(type, rewards)) == _FLOAT_ONLY
-        and set(map(type, lengths)) == _INT_ONLY
-        and set(map(type, updates)) == _INT_ONLY
-        and set(map(type, seeds)) <= _SEED_TYPES
-    ):
-        return None
+    """The columns of records whose fields have the types :func:`result_fields` checks, when
+    every value is valid (finite reward, length ≥ 1, update ≥ 0, ints in int64); else None."""
     n = len(rewards)
     try:
         reward_n = np.fromiter(rewards, np.float64, n)
@@ -335,6 +331,37 @@ def _fast_columns(
     return ResultColumns(reward_n, seed_n, eval_n, length_n, update_n)
 
 
+def result_fields(data: bytes) -> tuple[tuple, tuple, tuple, tuple] | None:
+    """The (rewards, seeds, lengths, updates) of a batch message whose records have the common
+    field types (float rewards, int lengths and updates, int or nil seeds), without checking
+    their values; None for anything else (a bare record, other types, bytes that do not unpack),
+    which :func:`decode_results` then decides. :func:`columns_from_fields` checks the values, on
+    the fields of one message or of many messages laid end to end."""
+    if not isinstance(data, (bytes, bytearray, memoryview)) or len(data) > MAX_BATCH_BYTES:
+        return None
+    try:
+        obj = unpack_strict(bytes(data), "result batch", max_array_len=MAX_BATCH_RECORDS)
+    except ProtocolError:
+        return None
+    if not (type(obj) is list and obj and set(map(type, obj)) == {list}):
+        return None
+    try:
+        fields = tuple(zip(*obj, strict=True))
+    except ValueError:  # records of different arities
+        return None
+    if len(fields) != 4:
+        return None
+    rewards, seeds, lengths, updates = fields
+    if not (
+        set(map(type, rewards)) == _FLOAT_ONLY
+        and set(map(type, lengths)) == _INT_ONLY
+        and set(map(type, updates)) == _INT_ONLY
+        and set(map(type, seeds)) <= _SEED_TYPES
+    ):
+        return None
+    return rewards, seeds, lengths, updates
+
+
 def decode_result_columns(data: bytes) -> ResultColumns:
     """Like :func:`decode_results` (same records accepted, same errors), as columns.
 
@@ -342,14 +369,9 @@ def decode_result_columns(data: bytes) -> ResultColumns:
     else (int rewards, a bare record, an invalid field) is decided by :func:`decode_results`.
     """
     buf = require_bytes(data, "result batch", MAX_BATCH_BYTES)
-    obj = unpack_strict(buf, "result batch", max_array_len=MAX_BATCH_RECORDS)
-    if type(obj) is list and obj and set(map(type, obj)) == {list}:
-        try:
-            fields = list(zip(*obj, strict=True))
-        except ValueError:  # records of different arities
-            fields = []
-        if len(fields) == 4:
-            cols = _fast_columns(*fields)
-            if cols is not None:
-                return cols
+    fields = result_fields(buf)
+    if fields is not None:
+        cols = columns_from_fields(*fields)
+        if cols is not None:
+            return cols
     return ResultColumns.from_results(decode_results(buf))

@@ -3,6 +3,7 @@ what it does when results arrive faster than updates use them."""
 
 from __future__ import annotations
 
+import msgpack
 import numpy as np
 import pytest
 
@@ -128,6 +129,63 @@ def test_whole_messages_give_what_one_record_at_a_time_gives(method: str) -> Non
     }
     for reason in ("bad_length", "bad_seed", "future_update", "malformed", "other_incarnation"):
         assert fast.rejected[reason] > 0, reason
+
+
+def odd_messages(learner: Learner, rng: np.random.Generator, update: int, count: int):
+    """`messages` plus what only the block path could get wrong: one-record batches, batches
+    whose types are right but a value is not (NaN reward, length 0, a negative update, a seed
+    outside int64), int rewards (decided record by record), a bad key."""
+    d, size = learner.spec.num_params, learner.noise.size
+    key = KEYS.results_for(learner.incarnation, "odd")
+    for key_payload in messages(learner, rng, update, count):
+        yield key_payload
+        kind = rng.random()
+        seed = int(rng.integers(0, size - d))
+        fresh = [float(rng.normal()), seed, int(rng.integers(1, MAX_STEPS)), update]
+        if kind < 0.15:
+            yield key, msgpack.packb([fresh])
+        elif kind < 0.2:
+            bad = [[float("nan"), seed, 3, update], [0.5, -1, 0, update], [0.5, 2, 3, -1]]
+            yield key, msgpack.packb([fresh, bad[int(rng.integers(3))], fresh])
+        elif kind < 0.23:
+            yield key, msgpack.packb([fresh, [1.0, 2**63, 3, update]])
+        elif kind < 0.26:
+            yield key, msgpack.packb([fresh, [1, seed, 3, update]])
+        elif kind < 0.28:
+            yield "dfd/ing/results/not-a-number/w", msgpack.packb([fresh])
+
+
+@pytest.mark.parametrize("method", ["dfd", "fd", "es"])
+def test_a_drain_taken_in_at_once_gives_what_one_message_at_a_time_gives(method: str) -> None:
+    """`ingest_result_messages` (the loop's path: every result message of one inbox drain)
+    against `ingest_results` per message: same θ after every update, counters, rejections,
+    evaluations, pending results and per-worker counts and staleness."""
+    block, ref = make(method), make(method)
+    ref.incarnation = block.incarnation
+    rng = np.random.default_rng(11)
+    updates = 0
+    for round_ in range(60):
+        drain = list(odd_messages(block, rng, block.update, int(rng.integers(1, 9))))
+        block.ingest_result_messages(drain, now=float(round_))
+        for key, payload in drain:
+            ref.ingest_results(key, payload, now=float(round_))
+        while block.ready():
+            assert ref.ready()
+            assert block.step() == ref.step()
+            assert block.theta.tobytes() == ref.theta.tobytes()
+            updates += 1
+        assert not ref.ready()
+    assert updates >= 20
+    assert block.batcher.counters() == ref.batcher.counters()
+    assert block.rejected == ref.rejected
+    assert block.results_by_worker == ref.results_by_worker
+    assert block.staleness_by_worker == ref.staleness_by_worker
+    assert block.batcher.pending_results() == ref.batcher.pending_results()
+    assert {u: block.evals.returns(u) for u in block.evals.updates()} == {
+        u: ref.evals.returns(u) for u in ref.evals.updates()
+    }
+    for reason in ("bad_length", "bad_seed", "malformed", "other_incarnation", "bad_key"):
+        assert block.rejected[reason] > 0, reason
 
 
 def test_a_flood_still_updates_and_every_result_has_one_fate() -> None:
