@@ -24,6 +24,7 @@ from dfd.protocol.policy import INIT_SCHEMES
 
 METHODS = ("dfd", "fd", "es")
 OPTIMIZERS = ("adam", "sgd")
+LR_SCALES = ("none", "sqrt")
 POLICIES = ("gaussian-mlp", "mlp", "linear")
 _RUN_ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
@@ -57,6 +58,8 @@ class LearnerOptions:
     auto: the env's alive bonus (Hopper-v5 1, Humanoid-v5 5) with --batch-size auto, else 0."""
     lr: float = 0.01
     """Learning rate of the optimizer."""
+    lr_scale: str = "none"
+    """With --batch-size auto: none (--lr at every N) or sqrt (--lr × √(N / --batch-min))."""
     optimizer: str = "adam"
     """Update rule: adam (β 0.9/0.999, ε 1e-8, gradient ascent) or sgd."""
     max_staleness: int = DEFAULT_MAX_STALENESS
@@ -184,6 +187,10 @@ class LearnerOptions:
         need(
             self.init in INIT_SCHEMES,
             f"--init must be one of {', '.join(INIT_SCHEMES)}, not {self.init!r}",
+        )
+        need(
+            self.lr_scale in LR_SCALES,
+            f"--lr-scale must be one of {', '.join(LR_SCALES)}, not {self.lr_scale!r}",
         )
         need(self.mode in ("peer", "client"), f"--mode must be peer or client, not {self.mode!r}")
         need(self.progress in ("auto", "bar", "log"), "--progress must be auto, bar or log")

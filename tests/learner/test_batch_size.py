@@ -71,6 +71,36 @@ def test_auto_follows_the_envs_workers_report() -> None:
     assert fields["batch_size"] == 32 and len(lr.batcher.pending_results()) == 8
 
 
+@pytest.mark.parametrize(("scale", "factor"), [("none", 1.0), ("sqrt", 8**0.5)])
+def test_lr_scale_follows_n(scale: str, factor: float) -> None:
+    """--lr-scale sqrt: the optimizer's lr is --lr × √(N / --batch-min) at the N in force, and
+    the step it makes is Adam's at that lr; none keeps --lr whatever N is."""
+    lr = _learner(batch_size="auto", batch_per_env=1.0, batch_min=10, lr_scale=scale)
+    assert lr.optimizer.lr == pytest.approx(0.01)
+    lr.ingest_status(KEYS.status("a"), _status(80), now=0.0)
+    assert lr.batcher.batch_size == 80 and lr.optimizer.lr == pytest.approx(0.01 * factor)
+    rng = np.random.default_rng(4)
+    batch = _results(lr, 80, rng)
+    for r in batch:
+        lr.ingest_result(r)
+    theta, window = lr.theta.copy(), ThetaWindow(lr.opts.max_staleness)
+    window.push(0, theta)
+    fields = lr.step()
+    assert fields["lr"] == pytest.approx(0.01 * factor)
+    est = estimate("dfd", batch, theta_u=theta, update=0, window=window, noise=lr.noise, sigma=0.02)
+    opt = make_optimizer("adam", lr.spec.num_params, 0.01 * factor)
+    want = (theta.astype(np.float64) + opt.step(est.grad)).astype(np.float32)
+    assert np.array_equal(lr.theta, want)
+    lr.ingest_status(KEYS.status("a"), _status(20), now=1.0)  # fewer envs: N and lr back down
+    back = 2**0.5 if scale == "sqrt" else 1.0
+    assert lr.batcher.batch_size == 20 and lr.optimizer.lr == pytest.approx(0.01 * back)
+
+
+def test_bad_lr_scale_is_refused() -> None:
+    with pytest.raises(OptionError, match="lr-scale"):
+        LearnerOptions(lr_scale="linear").validate()
+
+
 def test_auto_is_even_for_es() -> None:
     lr = _learner(method="es", batch_size="auto", batch_per_env=1.0, batch_min=4)
     lr.ingest_status(KEYS.status("a"), _status(7), now=0.0)
