@@ -19,10 +19,10 @@ from dfd.learner.options import (
     OptionError,
     option_help,
     parse_batch_size,
-    parse_reward_shift,
     parse_count,
     parse_endpoints,
     parse_int_list,
+    parse_reward_shift,
 )
 
 if sys.version_info >= (3, 11):

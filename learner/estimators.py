@@ -29,11 +29,12 @@ share one ν_k, so ‖λ_i‖² = σ²‖ε_i‖² − 2σ s_i ε_i·ν_k + ‖�
 
 computed over row chunks of ε small enough to stay in a core's L2 cache while the three passes
 over them run (ε·ε, ε·ν_k, Σ w_i s_i ε_i): those passes are float32, the table's own type, through
-BLAS, and everything per result (‖λ_i‖², w_i) and the sum over chunks is float64. That halves the
-estimate's CPU time against float64 passes at N = 400 (`bench/learner_load.py --cpu`, docs/
-performance.md) and agrees with them to ~1e-6 of the estimate's largest component (ES is the case ν = 0, w_i = F_i/σ²). Every estimate
-thus has the form g = (1/N) Σ_i w_i λ_i, and the per-result w_i, ‖λ_i‖² and ⟨λ_i, ν_i⟩ are
-returned for diagnostics (the paper's Section 4 bias: E⟨λ_i, ν_i⟩ = −‖ν_i‖²).
+BLAS, and everything per result (‖λ_i‖², w_i) and the sum over chunks is float64. That halves
+the estimate's CPU time against float64 passes at N = 400 (`bench/learner_load.py --cpu`,
+docs/performance.md) and agrees with them to ~1e-6 of the estimate's largest component (ES is
+the case ν = 0, w_i = F_i/σ²). Every estimate thus has the form g = (1/N) Σ_i w_i λ_i, and the
+per-result w_i, ‖λ_i‖² and ⟨λ_i, ν_i⟩ are returned for diagnostics (the paper's Section 4
+bias: E⟨λ_i, ν_i⟩ = −‖ν_i‖²).
 """
 
 from __future__ import annotations

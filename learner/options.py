@@ -368,7 +368,7 @@ def parse_reward_shift(text: str | float) -> float | str:
         raise OptionError(f"--reward-shift must be a number or auto, got {text!r}") from None
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def env_alive_bonus(env_id: str) -> float:
     """The reward a gymnasium env pays per step for staying alive: the MuJoCo locomotion envs'
     ``healthy_reward`` (Hopper-, Walker2d-, Ant-v5 1.0, Humanoid-v5 5.0); 0 for envs without one

@@ -39,8 +39,8 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Sequence
-from itertools import chain
 from dataclasses import dataclass, field
+from itertools import chain
 from pathlib import Path
 
 import numpy as np
@@ -222,7 +222,9 @@ class Learner:
             return
         self.ingest_records(worker, results, now)
 
-    def ingest_result_messages(self, messages: Sequence[tuple[str, bytes]], now: float = 0.0) -> None:
+    def ingest_result_messages(
+        self, messages: Sequence[tuple[str, bytes]], now: float = 0.0
+    ) -> None:
         """`ingest_results` for each (key, payload) in order, with the records of consecutive
         well-typed batches laid end to end and taken in as one block of columns.
 
@@ -275,7 +277,9 @@ class Learner:
             message_n = np.repeat(np.arange(len(block)), sizes)
             age_n = self.update - results.update_n
             window = (age_n >= 0) & (age_n <= self.opts.max_staleness)
-            stale_sums = np.bincount(message_n, weights=np.where(window, age_n, 0), minlength=len(block))
+            stale_sums = np.bincount(
+                message_n, weights=np.where(window, age_n, 0), minlength=len(block)
+            )
             accepted_n = (
                 np.array(sizes)
                 if taken is None
@@ -875,8 +879,28 @@ def _with_run_id(opts: LearnerOptions, run_id: str) -> LearnerOptions:
     return dataclasses.replace(opts, run_id=run_id, run_dir=opts.resolved_run_dir)
 
 
+def _take_in(learner: Learner, transport, msgs: list, now: float, kinds) -> None:
+    """One inbox drain into the learner, in arrival order; each run of result messages at once."""
+    RESULTS, OBS, _STATUS = kinds
+    results: list[tuple[str, bytes]] = []
+    for m in msgs:
+        if m.kind == RESULTS:
+            results.append((m.key, m.payload))
+            continue
+        if results:
+            learner.ingest_result_messages(results, now)
+            results = []
+        if m.kind == OBS:
+            learner.ingest_obs(m.payload, now)
+        else:
+            learner.ingest_status(m.key, m.payload, now)
+    if results:
+        learner.ingest_result_messages(results, now)
+    for reason, n in transport.inbox.dropped().items():
+        learner.rejected[reason] = n
+
+
 def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> None:
-    RESULTS, OBS, STATUS = kinds
     opts = learner.opts
     t0 = time.monotonic()
     metrics_path = run_dir / METRICS
@@ -887,23 +911,7 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
     with open(metrics_path, "a", buffering=1) as metrics:
         while not stop.event.is_set():
             now = time.monotonic()
-            msgs = transport.inbox.drain(timeout=0.05)
-            results: list[tuple[str, bytes]] = []  # a run of result messages, taken in at once
-            for m in msgs:
-                if m.kind == RESULTS:
-                    results.append((m.key, m.payload))
-                    continue
-                if results:
-                    learner.ingest_result_messages(results, now)
-                    results = []
-                if m.kind == OBS:
-                    learner.ingest_obs(m.payload, now)
-                else:
-                    learner.ingest_status(m.key, m.payload, now)
-            if results:
-                learner.ingest_result_messages(results, now)
-            for reason, n in transport.inbox.dropped().items():
-                learner.rejected[reason] = n
+            _take_in(learner, transport, transport.inbox.drain(timeout=0.05), now, kinds)
             for u, mean, _n in learner.completed_evals():
                 pending_eval = (u, mean)
             while learner.ready() and learner.budget_left > 0:
@@ -928,6 +936,10 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
                 keyframe = encode_theta(learner.theta_message(transport.worker_count))
                 transport.publish_theta(keyframe, keyframe)
                 last_theta_t = time.monotonic()
+        if stop.reason != "budget":
+            # Stopped from outside: what arrived since the last pass goes into the checkpoint's
+            # pending results (a resumed run uses it), not away with the process.
+            _take_in(learner, transport, transport.inbox.drain(), time.monotonic(), kinds)
         wall = learner.wall_s_before + time.monotonic() - t0
         progress.close()
         for u, mean, _n in learner.completed_evals():
