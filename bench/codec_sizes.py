@@ -20,6 +20,7 @@ import argparse
 import os
 import tempfile
 import time
+import zlib
 
 import numpy as np
 
@@ -118,13 +119,18 @@ def theta_messages() -> None:
                 obs_clip=5.0,
             )
             cells = []
-            for level in (1, 6, 9):
-                data = encode_theta(msg, level)
+            ways = (
+                ("L1", 1, zlib.Z_DEFAULT_STRATEGY),
+                ("L9", 9, zlib.Z_DEFAULT_STRATEGY),
+                ("Huffman only (the default)", 1, zlib.Z_HUFFMAN_ONLY),
+            )
+            for label, level, strategy in ways:
+                data = encode_theta(msg, level, strategy)
                 assert decode_theta(data).theta.tobytes() == theta.tobytes()
-                t_enc = _best_of(lambda m=msg, lv=level: encode_theta(m, lv))
+                t_enc = _best_of(lambda m=msg, lv=level, st=strategy: encode_theta(m, lv, st))
                 t_dec = _best_of(lambda b=data: decode_theta(b))
                 cells.append(
-                    f"L{level} {len(data)} B ({len(data) / raw:.1%}) "
+                    f"{label} {len(data)} B ({len(data) / raw:.1%}) "
                     f"enc {t_enc * 1e3:.2f} ms dec {t_dec * 1e3:.2f} ms"
                 )
             print(f"    {name:13s} " + " | ".join(cells))

@@ -166,14 +166,24 @@ class ThetaMessage:
         return int(self.obs_mean.shape[0])
 
 
-def encode_theta(msg: ThetaMessage, level: int = 1) -> bytes:
-    """The wire form of ``msg``; ``level`` is zlib's (0 = stored, 1 = fastest, 9 = smallest)."""
+def encode_theta(
+    msg: ThetaMessage, level: int = 1, strategy: int = zlib.Z_HUFFMAN_ONLY
+) -> bytes:
+    """The wire form of ``msg``; ``level`` is zlib's (0 = stored, 1 = fastest, 9 = smallest) and
+    ``strategy`` its deflate strategy.
+
+    The default, Huffman coding only, skips deflate's search for repeated strings: the byte
+    planes of float32 hold almost none (the mantissa planes are close to random), and what
+    shrinks is the skewed distribution of the sign/exponent plane, which Huffman coding alone
+    captures. Any zlib stream decodes the same way; ``bench/codec_sizes.py`` compares sizes and
+    times."""
     if not isinstance(msg, ThetaMessage):
         raise ProtocolError(f"expected a ThetaMessage, got {type(msg).__name__}")
     level = require_int(level, "zlib level", 0, 9)
     flat = np.concatenate([msg.theta, msg.obs_mean, msg.obs_std]).astype(_LE_F32, copy=False)
     planes = flat.view(np.uint8).reshape(-1, 4).T.copy()  # (4, n): byte j of every float
-    payload = zlib.compress(planes, level)
+    z = zlib.compressobj(level, zlib.DEFLATED, zlib.MAX_WBITS, 8, strategy)
+    payload = z.compress(planes) + z.flush()
     header = [THETA_FORMAT, msg.incarnation, msg.update, msg.eval_quota, msg.obs_clip]
     fields = [*header, msg.num_params, msg.obs_dim, payload, msg.digest]
     return msgpack.packb(fields, use_bin_type=True)

@@ -133,7 +133,8 @@ def test_round_trip_is_bit_exact(msg: ThetaMessage, level: int) -> None:
 @settings(max_examples=100, deadline=None)
 @given(messages(), st.integers(0, 9))
 def test_wire_layout_is_as_documented(msg: ThetaMessage, level: int) -> None:
-    payload = zlib.compress(_shuffle(msg.theta, msg.obs_mean, msg.obs_std), level)
+    z = zlib.compressobj(level, zlib.DEFLATED, zlib.MAX_WBITS, 8, zlib.Z_HUFFMAN_ONLY)
+    payload = z.compress(_shuffle(msg.theta, msg.obs_mean, msg.obs_std)) + z.flush()
     header = [THETA_FORMAT, msg.incarnation, msg.update, msg.eval_quota, msg.obs_clip]
     digest = hashlib.blake2b(
         msg.theta.astype("<f4").tobytes()
