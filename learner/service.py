@@ -663,6 +663,8 @@ class Learner:
                     "eval_history": self.eval_history[-2000:],
                     "update_timesteps": {str(k): v for k, v in self.update_timesteps.items()},
                     "obs_snapshot": [self.obs_snapshot[0].tolist(), self.obs_snapshot[1].tolist()],
+                    "results_by_worker": dict(self.results_by_worker),
+                    "staleness_by_worker": dict(self.staleness_by_worker),
                 }
             ),
             wall_s=wall_s,
@@ -720,6 +722,8 @@ class Learner:
                 self.rejected[k[len("rejected_") :]] = int(v)
         extra = json.loads(state.config) if state.config else {}
         self.eval_history = [tuple(x) for x in extra.get("eval_history", [])]
+        self.results_by_worker = Counter(extra.get("results_by_worker", {}))
+        self.staleness_by_worker = Counter(extra.get("staleness_by_worker", {}))
         saved = extra.get("update_timesteps", {})
         self.update_timesteps = {u: saved[str(u)] for u in sorted(map(int, saved))}
         if "obs_snapshot" in extra:

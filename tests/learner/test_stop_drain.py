@@ -65,6 +65,11 @@ def test_a_stop_from_outside_checkpoints_what_the_inbox_held(tmp_path) -> None:
     assert summary["timesteps"] == 20 * len(sent) and summary["stop_reason"] == "SIGINT"
     assert summary["results_by_worker"] == {"w0": len(sent)}
     assert len(transport.inbox) == 0
+    # the per-worker figures come back with the run
+    back = Learner.restore(learner.opts, state, 4, 1, 1000)
+    assert back.results_by_worker == learner.results_by_worker == {"w0": len(sent)}
+    assert back.staleness_by_worker == learner.staleness_by_worker
+    assert list(back.batcher.pending_results()) == sent
 
 
 def test_the_end_of_the_budget_takes_in_nothing_more(tmp_path) -> None:
