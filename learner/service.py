@@ -86,6 +86,9 @@ CHECKPOINT_MIN_INTERVAL_S = 2.0
 """A checkpoint (an fsync of the whole state) at most this often, however fast updates come."""
 THETA_REPEAT_S = 2.0
 STATUS_FRESH_S = 10.0
+FLEET_REFRESH_S = 1.0
+"""The workers' aggregate figures (envs in flight for auto N, busy, RSS) are recomputed at most
+this often, and at once when a worker appears or changes its envs."""
 """A worker's status counts in the metrics for this long (workers report every 2 s): a worker that
 left stops weighing on ``worker_busy_fraction``."""
 MAX_RESULT_KEYS = 100_000
@@ -163,6 +166,7 @@ class Learner:
         self._rlog = _RateLimitedLog()
         self._num_params = self.spec.num_params
         self._result_keys: dict[str, tuple[int, str | None]] = {}
+        self._fleet: tuple[float, int, dict[str, float | None]] | None = None
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -415,9 +419,17 @@ class Learner:
         if key not in self.worker_status and len(self.worker_status) >= MAX_TRACKED_WORKERS:
             for k in [k for k, (t, _) in self.worker_status.items() if now - t > STATUS_FRESH_S]:
                 del self.worker_status[k]
+                self._fleet = None
             if len(self.worker_status) >= MAX_TRACKED_WORKERS:
                 self._reject("status_overflow", f"more than {MAX_TRACKED_WORKERS} workers", now)
                 return
+        previous = self.worker_status.get(key)
+        if self._fleet is not None:  # a worker that joins or changes its envs moves N at once
+            at, envs, figures = self._fleet
+            counted = previous is not None and at - previous[0] <= STATUS_FRESH_S
+            change = status.envs - (previous[1].envs if counted else 0)
+            if change:
+                self._fleet = (at, envs + change, figures)
         self.worker_status[key] = (now, status)
         if self.opts.batch_auto:
             self.batcher.resize(
@@ -433,19 +445,34 @@ class Learner:
                     self.batcher.batch_size / self.opts.batch_min
                 )
 
+    def _fleet_figures(self, now: float) -> tuple[int, dict[str, float | None]]:
+        """(envs in flight, busy/RSS figures) over the workers that reported in the last
+        STATUS_FRESH_S: a pass over every worker, so made at most every FLEET_REFRESH_S of `now`;
+        in between, a report that adds envs (a worker joins, or changes its envs) is added to
+        the sum as it comes. A status message and a metrics row then cost O(1), not
+        O(workers), with thousands of workers reporting."""
+        fleet = self._fleet
+        if fleet is None or not 0 <= now - fleet[0] < FLEET_REFRESH_S:
+            fresh = [s for t, s in self.worker_status.values() if now - t <= STATUS_FRESH_S]
+            figures: dict[str, float | None] = {
+                "worker_busy_fraction": None,
+                "worker_peak_rss_mib": None,
+            }
+            if fresh:
+                figures = {
+                    "worker_busy_fraction": float(np.mean([s.busy for s in fresh])),
+                    "worker_peak_rss_mib": round(max(s.rss for s in fresh) / 2**20, 1),
+                }
+            fleet = self._fleet = (now, sum(s.envs for s in fresh), figures)
+        return fleet[1], fleet[2]
+
     def envs_in_flight(self, now: float) -> int:
         """Envs the workers that reported in the last STATUS_FRESH_S step in lockstep, in all."""
-        return sum(s.envs for t, s in self.worker_status.values() if now - t <= STATUS_FRESH_S)
+        return self._fleet_figures(now)[0]
 
     def worker_figures(self, now: float) -> dict[str, float | None]:
         """Mean busy fraction and largest peak RSS (MiB) of the workers that reported lately."""
-        fresh = [s for t, s in self.worker_status.values() if now - t <= STATUS_FRESH_S]
-        if not fresh:
-            return {"worker_busy_fraction": None, "worker_peak_rss_mib": None}
-        return {
-            "worker_busy_fraction": float(np.mean([s.busy for s in fresh])),
-            "worker_peak_rss_mib": round(max(s.rss for s in fresh) / 2**20, 1),
-        }
+        return dict(self._fleet_figures(now)[1])
 
     def worker_table(self) -> dict[str, dict]:
         """Each worker's last status, by worker id (for summary.json)."""

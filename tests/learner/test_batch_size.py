@@ -101,6 +101,19 @@ def test_bad_lr_scale_is_refused() -> None:
         LearnerOptions(lr_scale="linear").validate()
 
 
+def test_auto_follows_a_worker_that_changes_its_envs_at_once() -> None:
+    """The fleet's figures are refreshed at most once a second of reports, but a worker that
+    joins or changes its envs moves N with the very report that says so."""
+    lr = _learner(batch_size="auto", batch_per_env=1.0, batch_min=4)
+    for i in range(50):
+        lr.ingest_status(KEYS.status(f"w{i}"), _status(4), now=0.001 * i)
+    assert lr.batcher.batch_size == 200
+    lr.ingest_status(KEYS.status("w7"), _status(20), now=0.2)  # same worker, more envs
+    assert lr.batcher.batch_size == 216 and lr.envs_in_flight(0.2) == 216
+    lr.ingest_status(KEYS.status("w7"), _status(20), now=0.3)  # the same report again
+    assert lr.batcher.batch_size == 216
+
+
 def test_auto_is_even_for_es() -> None:
     lr = _learner(method="es", batch_size="auto", batch_per_env=1.0, batch_min=4)
     lr.ingest_status(KEYS.status("a"), _status(7), now=0.0)
