@@ -217,8 +217,10 @@ class Learner:
 
     def ingest_results(self, key: str, payload: bytes, now: float = 0.0) -> None:
         ours, worker = self._results_sender(key, now)
-        if not ours:
-            return
+        if ours:
+            self._ingest_payload(worker, payload, now)
+
+    def _ingest_payload(self, worker: str | None, payload: bytes, now: float) -> None:
         try:
             results = decode_result_columns(payload)
         except ProtocolError as exc:
@@ -248,12 +250,7 @@ class Learner:
             if fields is None:  # a bare record, other types, bytes that do not unpack
                 self._ingest_block(block, now)
                 block = []
-                try:
-                    results = decode_result_columns(payload)
-                except ProtocolError as exc:
-                    self._reject("malformed", str(exc), now)
-                    continue
-                self.ingest_records(worker, results, now)
+                self._ingest_payload(worker, payload, now)
             else:
                 block.append((worker, payload, fields))
         self._ingest_block(block, now)
@@ -297,12 +294,7 @@ class Learner:
 
     def _ingest_one_by_one(self, block: list[tuple[str | None, bytes, tuple]], now: float) -> None:
         for worker, payload, _ in block:
-            try:
-                results = decode_result_columns(payload)
-            except ProtocolError as exc:
-                self._reject("malformed", str(exc), now)
-                continue
-            self.ingest_records(worker, results, now)
+            self._ingest_payload(worker, payload, now)
 
     def ingest_records(
         self, worker: str | None, results: ResultColumns | list[Result], now: float = 0.0
