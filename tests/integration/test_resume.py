@@ -123,7 +123,9 @@ def test_a_resumed_learner_is_exact_and_rejects_the_old_incarnation(tmp_path):
         assert np.array_equal(new.theta, old.theta)
         assert new.theta.dtype == np.float32
     assert new.batcher.counts[Verdict.ACCEPTED] == old.batcher.counts[Verdict.ACCEPTED]
-    assert new.results_by_worker["w0"] == 5 * 8
+    # the per-worker counts carry over the restart: the run's whole history
+    assert new.results_by_worker["w0"] == old.results_by_worker["w0"] == 6 * 8 + 3 + 5 * 8
+    assert new.staleness_by_worker == old.staleness_by_worker
     assert old.rejected["other_incarnation"] == 0
 
 
