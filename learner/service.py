@@ -902,7 +902,7 @@ def _with_run_id(opts: LearnerOptions, run_id: str) -> LearnerOptions:
     return dataclasses.replace(opts, run_id=run_id, run_dir=opts.resolved_run_dir)
 
 
-def _take_in(learner: Learner, transport, msgs: list, now: float, kinds) -> None:
+def _drain_into(learner: Learner, transport, msgs: list, now: float, kinds) -> None:
     """One inbox drain into the learner, in arrival order; each run of result messages at once."""
     RESULTS, OBS, _STATUS = kinds
     results: list[tuple[str, bytes]] = []
@@ -934,7 +934,7 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
     with open(metrics_path, "a", buffering=1) as metrics:
         while not stop.event.is_set():
             now = time.monotonic()
-            _take_in(learner, transport, transport.inbox.drain(timeout=0.05), now, kinds)
+            _drain_into(learner, transport, transport.inbox.drain(timeout=0.05), now, kinds)
             for u, mean, _n in learner.completed_evals():
                 pending_eval = (u, mean)
             while learner.ready() and learner.budget_left > 0:
@@ -962,7 +962,7 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
         if stop.reason != "budget":
             # Stopped from outside: what arrived since the last pass goes into the checkpoint's
             # pending results (a resumed run uses it), not away with the process.
-            _take_in(learner, transport, transport.inbox.drain(), time.monotonic(), kinds)
+            _drain_into(learner, transport, transport.inbox.drain(), time.monotonic(), kinds)
         wall = learner.wall_s_before + time.monotonic() - t0
         progress.close()
         for u, mean, _n in learner.completed_evals():

@@ -136,7 +136,7 @@ def cosine(a: np.ndarray, b: np.ndarray) -> float:
     return float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)))
 
 
-def run(method, results, thetas, noise, sigma=SIGMA, window=None):
+def run(method, results, thetas, noise, sigma=SIGMA, window=None, **kw):
     u = len(thetas) - 1
     return estimate(
         method,
@@ -146,6 +146,7 @@ def run(method, results, thetas, noise, sigma=SIGMA, window=None):
         window=window if window is not None else window_of(thetas),
         noise=noise,
         sigma=sigma,
+        **kw,
     )
 
 
@@ -561,22 +562,12 @@ def test_reward_shift_is_the_estimate_of_rewards_minus_shift_per_step(
     d = 19
     rng = np.random.default_rng(21)
     thetas = theta_history(rng, d, updates=3, step=0.3)
-    u = len(thetas) - 1
     w = rng.normal(size=d)
     base = perturbed_results(rng, noise, thetas, [0] * 30 + [1] * 10, lambda a: float(w @ a))
     rewritten = [Result(r.reward - 1.5 * r.length, r.seed, r.length, r.update) for r in base]
 
     def est(results, shift):
-        return estimate(
-            method,
-            results,
-            theta_u=thetas[u],
-            update=u,
-            window=window_of(thetas),
-            noise=noise,
-            sigma=SIGMA,
-            reward_shift=shift,
-        )
+        return run(method, results, thetas, noise, reward_shift=shift)
 
     shifted, by_hand = est(base, 1.5), est(rewritten, 0.0)
     np.testing.assert_allclose(shifted.grad, by_hand.grad, rtol=1e-12, atol=1e-15)
