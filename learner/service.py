@@ -12,9 +12,11 @@ When results come faster than updates use them, the learner degrades by one rule
 memory and every result counted (summary.json `rejected_by_reason`, the batcher's counters):
 
 1. Each pass of the loop takes everything in the inbox and ingests it, a message at a time on
-   arrays (`Learner.ingest_columns`), then makes every update whose batch is complete, publishing
-   θ after each one, then drains again. Ingest costs a few µs per message plus well under a µs
-   per record, so updates run at the estimator's pace whatever the arrival rate.
+   arrays (`Learner.ingest_columns`), then makes every update whose batch is complete, then
+   drains again. θ goes out after the pass's last update, and after any update whose θ is to be
+   evaluated or when θ travels as deltas; the θs in between are counted (``theta_skipped``).
+   Ingest costs a few µs per message plus well under a µs per record, so updates run at the
+   estimator's pace whatever the arrival rate.
 2. The batcher keeps at most `max_pending` results (64 batches); beyond that the oldest pending
    ones are dropped as `overflow_dropped` (their timesteps count in the budget, like any result
    not used). Batches are taken in arrival order from what is kept; results whose θ left the
@@ -86,11 +88,11 @@ CHECKPOINT_MIN_INTERVAL_S = 2.0
 """A checkpoint (an fsync of the whole state) at most this often, however fast updates come."""
 THETA_REPEAT_S = 2.0
 STATUS_FRESH_S = 10.0
+"""A worker's status counts in the metrics for this long (workers report every 2 s): a worker that
+left stops weighing on ``worker_busy_fraction``."""
 FLEET_REFRESH_S = 1.0
 """The workers' aggregate figures (envs in flight for auto N, busy, RSS) are recomputed at most
 this often, and at once when a worker appears or changes its envs."""
-"""A worker's status counts in the metrics for this long (workers report every 2 s): a worker that
-left stops weighing on ``worker_busy_fraction``."""
 MAX_RESULT_KEYS = 100_000
 """Parsed result keys remembered (one per worker process and learner incarnation)."""
 _FUTURE = VERDICTS.index(Verdict.FUTURE_REJECTED)
@@ -167,6 +169,8 @@ class Learner:
         self._num_params = self.spec.num_params
         self._result_keys: dict[str, tuple[int, str | None]] = {}
         self._fleet: tuple[float, int, dict[str, float | None]] | None = None
+        self.theta_skipped = 0
+        """Updates whose θ was not published: the next update followed in the same pass."""
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -541,6 +545,18 @@ class Learner:
             else float(np.sqrt(np.mean(np.square(target - self.theta, dtype=np.float64)))),
         }
 
+    def publish_due(self, workers: int) -> bool:
+        """Whether θ_u must go on the wire now. Not when the learner is behind, i.e. the next
+        batch is already complete, θ goes out in full (a skipped delta would break workers'
+        chains) and θ_u asks for no evaluation: workers would start episodes on a θ the next
+        update replaces within the same pass, so only the pass's last θ is sent."""
+        return not (
+            self.opts.keyframe_every == 1
+            and self.eval_quota(workers) == 0
+            and self.budget_left > 0
+            and self.ready()
+        )
+
     def eval_quota(self, workers: int) -> int:
         o = self.opts
         if o.eval_episodes == 0 or self.update % o.eval_every != 0:
@@ -644,6 +660,7 @@ class Learner:
             "run_id": self.run_config.run_id,
             "timesteps": timesteps,
             "updates": self.update,
+            "theta_skipped": self.theta_skipped,
             "wall_s": round(wall_s, 3),
             "env_steps_per_s": timesteps / wall_s if wall_s > 0 else 0.0,
             "final_eval_return": self.final_eval_return(),
@@ -940,8 +957,11 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
             while learner.ready() and learner.budget_left > 0:
                 fields = learner.step()
                 workers = transport.worker_count
-                transport.publish_theta(*learner.theta_wire(workers))
-                last_theta_t = time.monotonic()
+                if learner.publish_due(workers):
+                    transport.publish_theta(*learner.theta_wire(workers))
+                    last_theta_t = time.monotonic()
+                else:
+                    learner.theta_skipped += 1
                 wall = learner.wall_s_before + time.monotonic() - t0
                 row = learner.metrics_row(fields, wall, pending_eval, workers, time.monotonic())
                 pending_eval = None

@@ -1,0 +1,111 @@
+"""Which θs the learner's loop puts on the wire when one pass completes several batches."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from dfd.learner.options import LearnerOptions
+from dfd.learner.service import SUMMARY, Learner, _loop, _Stop
+from dfd.learner.transport import OBS, RESULTS, STATUS, Inbox, Message
+from dfd.protocol.codec import decode_theta
+from dfd.protocol.delta import decode_delta
+from dfd.protocol.keys import Keys
+from dfd.protocol.records import Result, encode_results
+
+KEYS = Keys("pub")
+N = 8
+BATCHES = 5
+
+
+class Recorder:
+    """The loop's side of a transport: a real inbox, and the θ payloads it was given."""
+
+    def __init__(self) -> None:
+        self.inbox = Inbox()
+        self.worker_count = 1
+        self.published: list[bytes] = []
+
+    def publish_theta(self, payload: bytes, keyframe) -> None:
+        self.published.append(payload)
+
+
+def published_updates(payloads: list[bytes]) -> list[int]:
+    """The update of each θ published, a repeat of the same θ (the loop's 2 s resend) once."""
+    out: list[int] = []
+    for p in payloads:
+        try:
+            u = decode_theta(p).update
+        except Exception:
+            u = decode_delta(p).base_update + 1
+        if not out or out[-1] != u:
+            out.append(u)
+    return out
+
+
+def run_one_pass(tmp_path, **kw) -> tuple[Learner, Recorder]:
+    """BATCHES complete batches wait in the inbox when the loop starts, so its first pass makes
+    all the updates; the loop is stopped once they are made."""
+    opts = LearnerOptions(
+        env="InvertedPendulum-v5",
+        run_id="pub",
+        run_dir=tmp_path,
+        policy="linear",
+        noise_size=2**20,
+        batch_size=N,
+        total_timesteps=10 * N * BATCHES,
+        progress="log",
+        **kw,
+    ).validate()
+    learner = Learner.create(opts, 4, 1, 50)
+    rec = Recorder()
+    rng = np.random.default_rng(3)
+    d = learner.spec.num_params
+    rs = [
+        Result(float(rng.normal()), int(rng.integers(0, learner.noise.size - d)), 1, 0)
+        for _ in range(N * BATCHES)
+    ]
+    key = KEYS.results_for(learner.incarnation, "w0")
+    rec.inbox.put(Message(RESULTS, key, encode_results(rs)))
+    stop = _Stop()
+    kinds = (RESULTS, OBS, STATUS)
+    loop = threading.Thread(target=_loop, args=(learner, rec, tmp_path, stop, kinds))
+    loop.start()
+    try:
+        while loop.is_alive() and not (tmp_path / "metrics.jsonl").exists():
+            time.sleep(0.01)
+        while loop.is_alive() and learner.update < BATCHES:
+            time.sleep(0.01)
+    finally:
+        stop.set("SIGINT")
+        loop.join(60)
+    assert not loop.is_alive() and learner.update == BATCHES
+    return learner, rec
+
+
+def test_only_the_last_theta_of_a_pass_goes_out(tmp_path) -> None:
+    learner, rec = run_one_pass(tmp_path, eval_episodes=0)
+    assert published_updates(rec.published) == [BATCHES]
+    assert decode_theta(rec.published[-1]).theta.tobytes() == learner.theta.tobytes()
+    summary = json.loads((tmp_path / SUMMARY).read_text())
+    assert summary["theta_skipped"] == BATCHES - 1
+
+
+def test_a_theta_to_be_evaluated_still_goes_out(tmp_path) -> None:
+    learner, rec = run_one_pass(tmp_path, eval_episodes=2, eval_every=2)
+    assert published_updates(rec.published) == [2, 4, 5]
+    quotas = [decode_theta(p).eval_quota for p in rec.published]
+    assert quotas == [2, 2, 0]
+    assert learner.theta_skipped == 2
+
+
+@pytest.mark.parametrize("keyframe_every", [2, 3])
+def test_deltas_go_out_after_every_update(tmp_path, keyframe_every: int) -> None:
+    """A worker follows deltas one update at a time, so none may be left out."""
+    learner, rec = run_one_pass(tmp_path, eval_episodes=0, keyframe_every=keyframe_every)
+    assert published_updates(rec.published) == list(range(1, BATCHES + 1))
+    assert learner.theta_skipped == 0
