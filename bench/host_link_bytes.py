@@ -67,7 +67,7 @@ def param_count(env: str) -> int:
     e = gym.make(env)
     try:
         spaces = (e.observation_space, e.action_space)
-        spec = PolicySpec.from_spaces(o.policy, *spaces, tuple(o.hidden))
+        spec = PolicySpec.from_spaces(o.resolved_policy, *spaces, tuple(o.hidden))
     finally:
         e.close()
     return spec.num_params

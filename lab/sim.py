@@ -208,7 +208,7 @@ def calibrate(opts: SimOptions, ks: tuple[int, ...] | None = None, **cost_kw) ->
     """A cost model measured on this machine: step cost for K (and the K given), update cost."""
     lo = opts.learner
     ks = tuple(sorted(set(ks or ()) | {opts.k}))
-    steps = {k: measure_step_s(lo.env, k, lo.policy, tuple(lo.hidden)) for k in ks}
+    steps = {k: measure_step_s(lo.env, k, lo.resolved_policy, tuple(lo.hidden)) for k in ks}
     base, per = measure_update_s(lo)
     return CostModel(step_s_by_k=steps, update_base_s=base, update_per_result_s=per, **cost_kw)
 

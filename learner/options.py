@@ -64,8 +64,9 @@ class LearnerOptions:
     """Update rule: adam (β 0.9/0.999, ε 1e-8, gradient ascent) or sgd."""
     max_staleness: int = DEFAULT_MAX_STALENESS
     """Oldest result used, in updates behind θ_u; older results are dropped and counted."""
-    policy: str = "gaussian-mlp"
-    """Policy: gaussian-mlp (the paper's), mlp (deterministic) or linear (ARS-style)."""
+    policy: str = "auto"
+    """Policy: gaussian-mlp (the paper's), mlp (deterministic), linear (ARS-style) or auto: mlp
+    with --batch-size auto, gaussian-mlp with a number."""
     hidden: tuple[int, ...] = (64, 64)
     """Hidden layer sizes, comma separated (e.g. 64,64); ignored by the linear policy."""
     init: str = "normc"
@@ -146,6 +147,15 @@ class LearnerOptions:
         return env_alive_bonus(self.env) if self.batch_auto else 0.0
 
     @property
+    def resolved_policy(self) -> str:
+        """The policy kind: the one given, or for auto the deterministic mlp under --batch-size
+        auto (training then optimizes the policy that is evaluated, its mean action) and the
+        paper's gaussian-mlp with a number."""
+        if self.policy != "auto":
+            return self.policy
+        return "mlp" if self.batch_auto else "gaussian-mlp"
+
+    @property
     def initial_batch_size(self) -> int:
         """N of the first update: the number given, or --batch-min for auto."""
         return self.batch_min if self.batch_auto else int(self.batch_size)
@@ -177,8 +187,8 @@ class LearnerOptions:
             self.optimizer in OPTIMIZERS, f"--optimizer must be adam or sgd, not {self.optimizer!r}"
         )
         need(
-            self.policy in POLICIES,
-            f"--policy must be one of {', '.join(POLICIES)}, not {self.policy!r}",
+            self.policy in (*POLICIES, "auto"),
+            f"--policy must be one of {', '.join(POLICIES)} or auto, not {self.policy!r}",
         )
         need(
             self.reference in (*REFERENCES, "auto"),

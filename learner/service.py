@@ -175,7 +175,7 @@ class Learner:
     # ------------------------------------------------------------------ construction
     @classmethod
     def create(cls, opts: LearnerOptions, obs_dim: int, act_dim: int, max_episode_steps):
-        spec = PolicySpec(opts.policy, obs_dim, act_dim, tuple(opts.hidden))
+        spec = PolicySpec(opts.resolved_policy, obs_dim, act_dim, tuple(opts.hidden))
         rng = np.random.default_rng(opts.seed)
         theta = spec.init(rng, opts.init).astype(np.float32)
         noise = NoiseTable.shared(opts.noise_seed, opts.noise_size)
@@ -665,6 +665,7 @@ class Learner:
             "env_steps_per_s": timesteps / wall_s if wall_s > 0 else 0.0,
             "final_eval_return": self.final_eval_return(),
             "reward_shift": self.reward_shift,
+            "policy": self.spec.kind,
             "discarded": self.batcher.discarded_total,
             "rejected": sum(self.rejected.values()),
             "rejected_by_reason": dict(self.rejected),
@@ -714,7 +715,7 @@ class Learner:
 
     @classmethod
     def restore(cls, opts: LearnerOptions, state: LearnerState, obs_dim, act_dim, max_steps):
-        spec = PolicySpec(opts.policy, obs_dim, act_dim, tuple(opts.hidden))
+        spec = PolicySpec(opts.resolved_policy, obs_dim, act_dim, tuple(opts.hidden))
         if state.theta.shape != (spec.num_params,):
             raise StateError(
                 f"checkpoint θ has {state.theta.shape[0]} parameters, the policy {spec.num_params}"
@@ -781,7 +782,7 @@ def make_run_config(opts: LearnerOptions, incarnation: int, noise_digest: str) -
         incarnation=incarnation,
         env_id=opts.env,
         env_kwargs={},
-        policy_kind=opts.policy,
+        policy_kind=opts.resolved_policy,
         hidden=tuple(opts.hidden),
         sigma=opts.sigma,
         method=opts.method,
