@@ -18,9 +18,10 @@ What is modelled as in the services (learner/service.py, worker/service.py):
 - the learner takes in every message that arrived before it is free, then updates while a batch
   is ready, exactly the order of its loop; θ_{u+1} leaves it ``update_s`` after the batch was taken;
 - evaluation episodes run on the workers, as the θ message's ``eval_quota`` asks. One deliberate
-  difference: the service asks every worker process for at least one evaluation episode, which at
-  hundreds of workers would make evaluation the cluster's main work; here the quota goes to just
-  enough workers (rotating) to run ``eval_episodes``. With W ≤ eval_episodes the two agree.
+  difference: the service asks every worker process for at least one evaluation episode (and
+  with more processes than ``eval_episodes`` evaluates that much less often,
+  ``Learner.eval_every``); here the quota goes to just enough workers (rotating) to run
+  ``eval_episodes`` at the fixed cadence. With W ≤ eval_episodes the two agree.
 
 Not modelled: CPU contention between the learner and workers on one host (give ``step_s`` as
 measured beside the learner to match such a run), message loss, worker churn.

@@ -74,7 +74,8 @@ class LearnerOptions:
     eval_episodes: int = 10
     """Episodes of the unperturbed mean policy per evaluation (0 disables evaluation)."""
     eval_every: int = 5
-    """Evaluate θ_u every this many updates (the paper measured every update)."""
+    """Evaluate θ_u every this many updates (the paper measured every update); with more worker
+    processes W than --eval-episodes, every this × ⌈W / --eval-episodes⌉."""
     run_id: str = ""
     """Name of the run in Zenoh keys (dfd/RUN_ID/...); default: the run dir's name."""
     run_dir: Path | None = None

@@ -557,9 +557,18 @@ class Learner:
             and self.ready()
         )
 
+    def eval_every(self, workers: int) -> int:
+        """Updates between evaluations: --eval-every, stretched by ⌈W / --eval-episodes⌉ once the
+        W worker processes outnumber the episodes wanted. Every process that gets θ_u's quota runs
+        at least one episode, so an evaluation costs max(W, episodes) episodes; stretching keeps
+        that at about --eval-episodes per --eval-every updates whatever W is (at W = 1000 and
+        K = 1 the fixed cadence would spend ~14 % of all episodes evaluating)."""
+        o = self.opts
+        return o.eval_every * max(1, -(-workers // max(1, o.eval_episodes)))
+
     def eval_quota(self, workers: int) -> int:
         o = self.opts
-        if o.eval_episodes == 0 or self.update % o.eval_every != 0:
+        if o.eval_episodes == 0 or self.update % self.eval_every(workers) != 0:
             return 0
         return -(-o.eval_episodes // max(1, workers))
 

@@ -109,3 +109,34 @@ def test_deltas_go_out_after_every_update(tmp_path, keyframe_every: int) -> None
     learner, rec = run_one_pass(tmp_path, eval_episodes=0, keyframe_every=keyframe_every)
     assert published_updates(rec.published) == list(range(1, BATCHES + 1))
     assert learner.theta_skipped == 0
+
+
+@pytest.mark.parametrize(
+    ("workers", "every", "quota"),
+    [(1, 5, 10), (2, 5, 5), (10, 5, 1), (11, 10, 1), (64, 35, 1), (1000, 500, 1)],
+)
+def test_evaluation_cadence_stretches_with_more_workers_than_episodes(
+    workers: int, every: int, quota: int
+) -> None:
+    """Each worker process asked runs ≥ 1 episode, so beyond --eval-episodes workers the learner
+    evaluates less often: about --eval-episodes episodes per --eval-every updates at any W."""
+    opts = LearnerOptions(
+        env="InvertedPendulum-v5",
+        run_id="ev",
+        policy="linear",
+        noise_size=2**20,
+        batch_size=N,
+        eval_episodes=10,
+        eval_every=5,
+    ).validate()
+    learner = Learner.create(opts, 4, 1, 50)
+    asked = []
+    for u in range(2 * every + 1):
+        learner.update = u
+        q = learner.eval_quota(workers)
+        if q:
+            asked.append(u)
+            assert q == quota and q * workers >= 10
+    assert asked == [0, every, 2 * every]
+    if workers > 10:  # eval episodes per update stay ≤ --eval-episodes / --eval-every
+        assert quota * workers / every <= 10 / 5
