@@ -9,6 +9,7 @@ key                            declared by                carries
 ``dfd/<run>/theta``            learner (publisher)        θ messages (:mod:`.codec`)
 ``dfd/<run>/latest_theta``     learner (queryable)        the newest θ message, for late joiners
 ``dfd/<run>/config``           learner (queryable)        the run config (:mod:`.runconfig`)
+``dfd/<run>/learner_status``   learner (queryable)        the learner's progress (:mod:`.status`)
 ``dfd/<run>/results/<inc>/<w>``  workers (publishers)     result batches (:mod:`.records`) for
                                                           learner incarnation ``<inc>`` from
                                                           worker ``<w>``
@@ -21,7 +22,8 @@ key                            declared by                carries
 
 Results carry the learner incarnation in their key so a learner pairs a result with its own θ only
 (never with the θ of a crashed predecessor whose update numbers coincide). Workers that do not know
-the run id query :data:`DISCOVER_CONFIG`.
+the run id query :data:`DISCOVER_CONFIG`; ``dfd-learner status`` asks
+:data:`DISCOVER_LEARNER_STATUS` and listens on :data:`DISCOVER_WORKER_STATUS`.
 """
 
 from __future__ import annotations
@@ -34,6 +36,8 @@ from dfd.protocol.errors import INT64_MAX, ProtocolError
 
 __all__ = [
     "DISCOVER_CONFIG",
+    "DISCOVER_LEARNER_STATUS",
+    "DISCOVER_WORKER_STATUS",
     "PREFIX",
     "RUN_ID_PATTERN",
     "WORKER_ID_PATTERN",
@@ -51,6 +55,10 @@ WORKER_ID_PATTERN = r"[A-Za-z0-9_.-]{1,128}"
 """Worker ids such as ``<hostname>-<pid>``; dots are allowed for fully qualified host names."""
 DISCOVER_CONFIG = f"{PREFIX}/*/config"
 """Query this to find the runs whose learners are reachable."""
+DISCOVER_LEARNER_STATUS = f"{PREFIX}/*/learner_status"
+"""Query this for the progress of every reachable learner."""
+DISCOVER_WORKER_STATUS = f"{PREFIX}/*/status/*"
+"""Subscribe to this for the status reports of every run's workers."""
 
 _RUN_ID = re.compile(RUN_ID_PATTERN)
 _WORKER_ID = re.compile(WORKER_ID_PATTERN)
@@ -142,6 +150,11 @@ class Keys:
     def config(self) -> str:
         """The run config (learner's queryable)."""
         return f"{self.root}/config"
+
+    @property
+    def learner_status(self) -> str:
+        """The learner's progress (learner's queryable): update, timesteps, rate, last eval."""
+        return f"{self.root}/learner_status"
 
     @property
     def results(self) -> str:

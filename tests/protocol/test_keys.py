@@ -12,6 +12,8 @@ from hypothesis import strategies as st
 from dfd.protocol.errors import INT64_MAX, ProtocolError
 from dfd.protocol.keys import (
     DISCOVER_CONFIG,
+    DISCOVER_LEARNER_STATUS,
+    DISCOVER_WORKER_STATUS,
     Keys,
     parse_results_key,
     parse_results_key_worker,
@@ -51,6 +53,9 @@ def test_every_key_is_named_as_documented() -> None:
     assert k.control == "dfd/hopper-124/control"
     assert k.eval == "dfd/hopper-124/eval"
     assert DISCOVER_CONFIG == "dfd/*/config"
+    assert k.learner_status == "dfd/hopper-124/learner_status"
+    assert DISCOVER_LEARNER_STATUS == "dfd/*/learner_status"
+    assert DISCOVER_WORKER_STATUS == "dfd/*/status/*"
 
 
 @settings(max_examples=300, deadline=None)
@@ -60,6 +65,7 @@ def test_keys_are_valid_zenoh_key_expressions_that_match_as_intended(
 ) -> None:
     k = Keys(run_id)
     singles = [k.theta, k.latest_theta, k.config, k.obs_stats, k.control, k.eval]
+    singles += [k.learner_status]
     singles += [k.results_for(incarnation), k.worker(worker_id), k.status(worker_id)]
     for key in singles:
         assert "*" not in key and key.startswith(f"dfd/{run_id}/")
@@ -68,6 +74,12 @@ def test_keys_are_valid_zenoh_key_expressions_that_match_as_intended(
     assert _ke(k.workers).includes(_ke(k.worker(worker_id)))
     assert _ke(k.status_all).includes(_ke(k.status(worker_id)))
     assert _ke(DISCOVER_CONFIG).includes(_ke(k.config))
+    assert _ke(DISCOVER_LEARNER_STATUS).includes(_ke(k.learner_status))
+    assert _ke(DISCOVER_WORKER_STATUS).includes(_ke(k.status(worker_id)))
+    # the status view's wildcards see nothing of θ, results or the config
+    for other in (k.theta, k.latest_theta, k.config, k.results_for(incarnation)):
+        assert not _ke(DISCOVER_LEARNER_STATUS).intersects(_ke(other))
+        assert not _ke(DISCOVER_WORKER_STATUS).intersects(_ke(other))
     # Wildcards stay inside their own channel and run.
     for other in (k.theta, k.obs_stats, k.worker(worker_id), k.config):
         assert not _ke(k.results_all).intersects(_ke(other))
