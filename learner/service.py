@@ -59,6 +59,7 @@ from dfd.learner.diagnostics import batch_diagnostics
 from dfd.learner.estimators import estimate
 from dfd.learner.optim import make_optimizer
 from dfd.learner.options import LearnerOptions
+from dfd.learner.progress import UpdateRate
 from dfd.learner.state import LearnerState, StateError, load_state, save_state
 from dfd.protocol.codec import ThetaMessage, encode_theta
 from dfd.protocol.delta import DEFAULT_CHUNK, ThetaDelta, apply_delta, encode_delta, quantize_delta
@@ -76,7 +77,12 @@ from dfd.protocol.records import (
     split_seed,
 )
 from dfd.protocol.runconfig import RunConfig, encode_run_config
-from dfd.protocol.status import WorkerStatus, decode_status
+from dfd.protocol.status import (
+    LearnerStatus,
+    WorkerStatus,
+    decode_status,
+    encode_learner_status,
+)
 
 log = logging.getLogger(__name__)
 
@@ -87,6 +93,8 @@ CONFIG = "config.toml"
 CHECKPOINT_MIN_INTERVAL_S = 2.0
 """A checkpoint (an fsync of the whole state) at most this often, however fast updates come."""
 THETA_REPEAT_S = 2.0
+LEARNER_STATUS_EVERY_S = 1.0
+"""The figures the ``learner_status`` queryable answers with are refreshed this often."""
 STATUS_FRESH_S = 10.0
 """A worker's status counts in the metrics for this long (workers report every 2 s): a worker that
 left stops weighing on ``worker_busy_fraction``."""
@@ -659,6 +667,27 @@ class Learner:
             **self.worker_figures(now),
         }
 
+    def learner_status(self, wall_s: float, rate: UpdateRate, workers: int) -> LearnerStatus:
+        """What the ``learner_status`` queryable answers: θ_u's update and the timesteps of its
+        metrics.jsonl line, the update rate, the last completed evaluation."""
+        updates_per_s, window_s = rate.rate()
+        last_eval = self.eval_history[-1] if self.eval_history else None
+        return LearnerStatus(
+            incarnation=self.incarnation,
+            env_id=self.opts.env,
+            method=self.opts.method,
+            update=self.update,
+            timesteps=self.update_timesteps.get(self.update, self.batcher.budget_timesteps),
+            total_timesteps=self.opts.total_timesteps,
+            updates_per_s=updates_per_s,
+            rate_window_s=window_s,
+            eval_return=None if last_eval is None else float(last_eval[2]),
+            eval_update=None if last_eval is None else int(last_eval[0]),
+            eval_timesteps=None if last_eval is None else int(last_eval[1]),
+            workers=workers,
+            wall_s=max(0.0, wall_s),
+        )
+
     def summary(self, wall_s: float, stop_reason: str) -> dict:
         """summary.json's contents at the end of a run."""
         timesteps = self.batcher.budget_timesteps
@@ -958,9 +987,21 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
     last_ckpt_update, last_ckpt_t = learner.update, time.monotonic()
     last_theta_t = time.monotonic()
     pending_eval: tuple[int, float] | None = None
+    rate = UpdateRate()
+    last_status_t = -math.inf
+
+    def refresh_status(now: float) -> None:
+        rate.add(now, learner.update)
+        wall = learner.wall_s_before + now - t0
+        status = learner.learner_status(wall, rate, transport.worker_count)
+        transport.set_learner_status(encode_learner_status(status))
+
     with open(metrics_path, "a", buffering=1) as metrics:
         while not stop.event.is_set():
             now = time.monotonic()
+            if now - last_status_t >= LEARNER_STATUS_EVERY_S:
+                refresh_status(now)
+                last_status_t = now
             _drain_into(learner, transport, transport.inbox.drain(timeout=0.05), now, kinds)
             for u, mean, _n in learner.completed_evals():
                 pending_eval = (u, mean)

@@ -12,6 +12,9 @@ one SIGSTOPped worker (d = 67k, 8 updates/s) filled its socket buffers in ~3 s a
 every update of the run for 5 s, until Zenoh closed that worker's transport. A worker only ever
 uses the newest θ, and the loop sends θ_u again after 2 s without an update; a worker that
 misses a delta asks the ``latest_theta`` queryable for a keyframe.
+
+The ``learner_status`` queryable answers with the figures the loop last handed over (refreshed
+every second), so a status view that joins late gets them at once; nothing is put for it.
 """
 
 from __future__ import annotations
@@ -131,6 +134,7 @@ class LearnerTransport:
         self.keys = keys
         self.inbox = inbox
         self._config_bytes = b""
+        self._status_bytes = b""
         self._keyframe: ThetaMessage | bytes | None = None  # θ_u's keyframe, encoded on demand
         self._workers: set[str] = set()
         self._lock = threading.Lock()
@@ -145,6 +149,7 @@ class LearnerTransport:
             session.declare_subscriber(keys.status_all, self._on_status),
             session.declare_queryable(keys.config, self._on_config_query),
             session.declare_queryable(keys.latest_theta, self._on_theta_query),
+            session.declare_queryable(keys.learner_status, self._on_learner_status_query),
             session.liveliness().declare_subscriber(
                 keys.workers, self._on_liveliness, history=True
             ),
@@ -163,6 +168,11 @@ class LearnerTransport:
     def _on_config_query(self, query: zenoh.Query) -> None:
         if self._config_bytes:
             query.reply(self.keys.config, self._config_bytes)
+
+    def _on_learner_status_query(self, query: zenoh.Query) -> None:
+        payload = self._status_bytes  # replaced whole by the loop: no lock needed
+        if payload:
+            query.reply(self.keys.learner_status, payload)
 
     def _on_theta_query(self, query: zenoh.Query) -> None:
         with self._lock:
@@ -189,6 +199,10 @@ class LearnerTransport:
 
     def set_config(self, payload: bytes) -> None:
         self._config_bytes = payload
+
+    def set_learner_status(self, payload: bytes) -> None:
+        """What the ``learner_status`` queryable answers from now on (the loop's latest)."""
+        self._status_bytes = payload
 
     def publish_theta(self, payload: bytes, keyframe: ThetaMessage | bytes) -> None:
         """Put ``payload`` (θ_u's keyframe or delta) on the θ key; ``keyframe`` (a message, or

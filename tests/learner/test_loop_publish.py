@@ -29,9 +29,13 @@ class Recorder:
         self.inbox = Inbox()
         self.worker_count = 1
         self.published: list[bytes] = []
+        self.statuses: list[bytes] = []
 
     def publish_theta(self, payload: bytes, keyframe) -> None:
         self.published.append(payload)
+
+    def set_learner_status(self, payload: bytes) -> None:
+        self.statuses.append(payload)
 
 
 def published_updates(payloads: list[bytes]) -> list[int]:

@@ -22,6 +22,9 @@ class InboxOnly:
         self.inbox = Inbox()
         self.worker_count = 0
 
+    def set_learner_status(self, payload: bytes) -> None:
+        pass  # what the learner_status queryable would answer: not this test's concern
+
 
 def _learner(tmp_path) -> Learner:
     opts = LearnerOptions(
