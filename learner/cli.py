@@ -17,6 +17,7 @@ import typer
 from dfd.learner.options import (
     LearnerOptions,
     OptionError,
+    StatusOptions,
     option_help,
     parse_batch_size,
     parse_count,
@@ -219,6 +220,51 @@ def simulate(
         f"{summary['wall_s']:.1f} virtual s ({summary['sim']['physical_s']:.0f} s real), "
         f"final eval {summary['final_eval_return']}"
     )
+
+
+_SHELP = option_help(StatusOptions)
+_S = StatusOptions()
+
+
+def _sopt(name: str, flag: str | None = None, **kw: Any) -> Any:
+    flag = flag or "--" + name.replace("_", "-")
+    return typer.Option(flag, help=_SHELP[name], envvar="DFD_" + name.upper(), **kw)
+
+
+@app.command()
+def status(
+    connect: Annotated[str, _sopt("connect")] = ",".join(_S.connect),
+    run: Annotated[str, _sopt("run", metavar="RUN_ID")] = _S.run,
+    watch: Annotated[bool, _sopt("watch", "--watch/--no-watch")] = _S.watch,
+    every_s: Annotated[float, _sopt("every_s")] = _S.every_s,
+    window_s: Annotated[float, _sopt("window_s")] = _S.window_s,
+    timeout_s: Annotated[float, _sopt("timeout_s")] = _S.timeout_s,
+    mode: Annotated[str, _sopt("mode")] = _S.mode,
+    zenoh_config: Annotated[Path | None, _sopt("zenoh_config")] = None,
+) -> None:
+    """Show the runs a Zenoh node reaches: each learner's progress and each worker's figures.
+
+    Read-only: puts nothing, serves nothing. Exit code 0 when a run was shown (or on Ctrl-C
+    with --watch), 1 when none was found or nothing could be reached, 2 for invalid options.
+    """
+    try:
+        opts = StatusOptions(
+            connect=parse_endpoints(connect),
+            run=run.strip(),
+            watch=watch,
+            every_s=every_s,
+            window_s=window_s,
+            timeout_s=timeout_s,
+            mode=mode,
+            zenoh_config=zenoh_config,
+        ).validate()
+    except OptionError as exc:
+        typer.echo(f"dfd-learner: error: {exc}", err=True)
+        raise typer.Exit(2) from None
+
+    from dfd.learner.status_client import run_status
+
+    raise typer.Exit(run_status(opts=opts))
 
 
 def _is_default(ctx: typer.Context, name: str) -> bool:

@@ -328,9 +328,9 @@ def _slug(text: str) -> str:
     return (s or "run")[:64]
 
 
-def option_help() -> dict[str, str]:
-    """Field name → the docstring under it (used as --help text)."""
-    src = inspect.getsource(LearnerOptions)
+def option_help(cls: type | None = None) -> dict[str, str]:
+    """Field name → the docstring under it (used as --help text), of `cls` (LearnerOptions)."""
+    src = inspect.getsource(LearnerOptions if cls is None else cls)
     tree = ast.parse(src)
     cls = tree.body[0]
     assert isinstance(cls, ast.ClassDef)
@@ -433,3 +433,53 @@ def parse_endpoints(text: str | tuple[str, ...] | list[str]) -> tuple[str, ...]:
     if isinstance(text, (tuple, list)):
         return tuple(str(v) for v in text)
     return tuple(v.strip() for v in str(text).split(",") if v.strip())
+
+
+@dataclass(frozen=True)
+class StatusOptions:
+    """Every option of `dfd-learner status` (a read-only view of the runs a Zenoh node reaches)."""
+
+    connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    """Zenoh endpoint(s) of a learner or router, comma separated (e.g. tcp/HOST:7447)."""
+    run: str = ""
+    """Show only this run id (default: every run that answers)."""
+    watch: bool = False
+    """Refresh every --every-s seconds until Ctrl-C."""
+    every_s: float = 2.0
+    """With --watch: seconds between refreshes."""
+    window_s: float = 5.0
+    """Seconds of worker status reports to listen to (workers report every 2 s; env steps/s needs
+    two reports). Without --watch, it ends sooner once every worker has reported twice."""
+    timeout_s: float = 5.0
+    """Seconds to wait for the connection and for the learners' answers."""
+    mode: str = "client"
+    """Zenoh session mode: client (of the learner or a router) or peer."""
+    zenoh_config: Path | None = None
+    """Zenoh JSON5 config file (TLS, auth, ...); the flags above override it."""
+
+    def validate(self) -> StatusOptions:
+        from dfd.protocol.errors import ProtocolError
+        from dfd.protocol.keys import validate_run_id
+        from dfd.protocol.zenoh_config import validate_endpoint
+
+        if not self.connect:
+            raise OptionError("--connect needs at least one endpoint, e.g. tcp/HOST:7447")
+        for ep in self.connect:
+            try:
+                validate_endpoint(ep)
+            except ValueError as exc:
+                raise OptionError(f"--connect: {exc}") from None
+        if self.run:
+            try:
+                validate_run_id(self.run)
+            except ProtocolError as exc:
+                raise OptionError(f"--run: {exc}") from None
+        for name in ("every_s", "window_s", "timeout_s"):
+            value = getattr(self, name)
+            if not (value > 0 and value < float("inf")):
+                raise OptionError(f"--{name.replace('_', '-')} must be > 0, got {value}")
+        if self.mode not in ("client", "peer"):
+            raise OptionError(f"--mode must be client or peer, not {self.mode!r}")
+        if self.zenoh_config is not None and not Path(self.zenoh_config).is_file():
+            raise OptionError(f"--zenoh-config: no such file {self.zenoh_config}")
+        return self
