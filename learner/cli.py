@@ -17,6 +17,7 @@ import typer
 from dfd.learner.options import (
     LearnerOptions,
     OptionError,
+    PlayOptions,
     option_help,
     parse_batch_size,
     parse_count,
@@ -219,6 +220,54 @@ def simulate(
         f"{summary['wall_s']:.1f} virtual s ({summary['sim']['physical_s']:.0f} s real), "
         f"final eval {summary['final_eval_return']}"
     )
+
+
+_PLAY_HELP = option_help(PlayOptions)
+_P = PlayOptions()
+
+
+def _play_opt(name: str, **kw: Any) -> Any:
+    return typer.Option("--" + name.replace("_", "-"), help=_PLAY_HELP[name], **kw)
+
+
+@app.command()
+def play(
+    source: Annotated[
+        Path, typer.Argument(help=_PLAY_HELP["source"], metavar="RUN_DIR|CHECKPOINT")
+    ],
+    episodes: Annotated[int, _play_opt("episodes")] = _P.episodes,
+    seed: Annotated[int, _play_opt("seed")] = _P.seed,
+    max_steps: Annotated[int, _play_opt("max_steps")] = _P.max_steps,
+    video: Annotated[Path | None, _play_opt("video")] = None,
+    fps: Annotated[float, _play_opt("fps")] = _P.fps,
+    width: Annotated[int, _play_opt("width")] = _P.width,
+    height: Annotated[int, _play_opt("height")] = _P.height,
+) -> None:
+    """Run a run's policy (its mean action, its observation statistics): one line per episode
+    with its return and length, then their mean; --video records them."""
+    try:
+        opts = PlayOptions(
+            source=source,
+            episodes=episodes,
+            seed=seed,
+            max_steps=max_steps,
+            video=video,
+            fps=fps,
+            width=width,
+            height=height,
+        ).validate()
+    except OptionError as exc:
+        typer.echo(f"dfd-learner: error: {exc}", err=True)
+        raise typer.Exit(2) from None
+
+    from dfd.lab.play import PlayError
+    from dfd.lab.play import play as run_play
+
+    try:
+        run_play(opts, echo=typer.echo)
+    except PlayError as exc:
+        typer.echo(f"dfd-learner: error: {exc}", err=True)
+        raise typer.Exit(2) from None
 
 
 def _is_default(ctx: typer.Context, name: str) -> bool:

@@ -312,6 +312,65 @@ class LearnerOptions:
         return "\n".join(lines) + "\n"
 
 
+VIDEO_SUFFIXES = (".mp4", ".gif")
+
+
+@dataclass(frozen=True)
+class PlayOptions:
+    """Every option of `dfd-learner play`: run a trained policy and print (or record) episodes."""
+
+    source: Path = Path("runs")
+    """A run directory (its checkpoint.npz and config.toml), or a checkpoint file beside its
+    config.toml."""
+    episodes: int = 3
+    """Episodes to run."""
+    seed: int = 0
+    """Episode i (from 0) starts from env.reset(seed=SEED + i)."""
+    max_steps: int = 0
+    """End each episode after this many steps (0: at the env's own time limit)."""
+    video: Path | None = None
+    """Record the episodes to this .mp4 or .gif, rendered offscreen (needs the video extra:
+    imageio, imageio-ffmpeg)."""
+    fps: float = 0.0
+    """Frames per second of the video (0: the env's render_fps); a .gif keeps every k-th
+    frame so that it plays at <= 50."""
+    width: int = 480
+    """Video width in pixels (even for .mp4)."""
+    height: int = 480
+    """Video height in pixels (even for .mp4)."""
+
+    def validate(self) -> PlayOptions:
+        def need(cond: bool, msg: str) -> None:
+            if not cond:
+                raise OptionError(msg)
+
+        need(self.episodes >= 1, f"--episodes must be >= 1, got {self.episodes}")
+        need(self.max_steps >= 0, f"--max-steps must be >= 0, got {self.max_steps}")
+        need(
+            0 <= self.fps < float("inf"), f"--fps must be > 0 (or 0 for the env's), got {self.fps}"
+        )
+        need(
+            1 <= self.width <= 8192 and 1 <= self.height <= 8192,
+            f"--width and --height must be 1 to 8192 pixels, got {self.width}x{self.height}",
+        )
+        if self.video is not None:
+            video = Path(self.video)
+            need(
+                video.suffix.lower() in VIDEO_SUFFIXES,
+                f"--video must end in .mp4 or .gif, got {str(video)!r}",
+            )
+            need(
+                video.suffix.lower() != ".mp4" or (self.width % 2 == 0 and self.height % 2 == 0),
+                f"--width and --height must be even for .mp4 (H.264 4:2:0), "
+                f"got {self.width}x{self.height}",
+            )
+            need(
+                video.parent.is_dir(),
+                f"--video {video}: no directory {str(video.parent)!r} to write it in",
+            )
+        return self
+
+
 def _toml_value(value: Any) -> str:
     if isinstance(value, bool):
         return "true" if value else "false"
@@ -328,9 +387,9 @@ def _slug(text: str) -> str:
     return (s or "run")[:64]
 
 
-def option_help() -> dict[str, str]:
-    """Field name → the docstring under it (used as --help text)."""
-    src = inspect.getsource(LearnerOptions)
+def option_help(cls: type = LearnerOptions) -> dict[str, str]:
+    """Field name → the docstring under it (used as --help text) for an options dataclass."""
+    src = inspect.getsource(cls)
     tree = ast.parse(src)
     cls = tree.body[0]
     assert isinstance(cls, ast.ClassDef)
@@ -344,7 +403,7 @@ def option_help() -> dict[str, str]:
             and isinstance(nxt.value, ast.Constant)
             and isinstance(nxt.value.value, str)
         ):
-            out[node.target.id] = nxt.value.value
+            out[node.target.id] = " ".join(nxt.value.value.split())
     return out
 
 
