@@ -471,7 +471,10 @@ def play(opts: PlayOptions, *, echo: Callable[[str], None]) -> list[Episode]:
         )
         if video_path is not None:
             fps = opts.fps or float(env.metadata.get("render_fps") or 0) or 30.0
-            video = _VideoFile(video_path, fps)
+            try:
+                video = _VideoFile(video_path, fps)
+            except Exception as exc:  # imageio raises its own types for a writer it cannot open
+                raise PlayError(f"--video {video_path}: {_one_line(exc)}") from None
         episodes = []
         for i in range(opts.episodes):
             try:
@@ -501,7 +504,10 @@ def play(opts: PlayOptions, *, echo: Callable[[str], None]) -> list[Episode]:
             f"length {np.mean(lengths):.1f}"
         )
         if video is not None:
-            video.finish()
+            try:
+                video.finish()
+            except Exception as exc:  # a full disk, or an encoder that gave up
+                raise PlayError(f"--video {video_path}: {_one_line(exc)}") from None
             h, w = video.shape[:2] if video.shape else (opts.height, opts.width)
             via = f", MUJOCO_GL={backend}" if backend else ""
             echo(f"video: {video_path}, {video.frames} frames of {w}x{h} at {video.fps:g} fps{via}")
