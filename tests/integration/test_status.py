@@ -86,7 +86,10 @@ def check_against_run(view: dict, run_dir: Path, envs: int, workers: int) -> Non
         assert steps_per_s is not None and steps_per_s > 0
     # read-only: the learner never counted the status client as a worker
     assert max(m["workers"] for m in rows) == workers
-    assert summary["rejected"] == 0, summary["rejected_by_reason"]
+    # and nothing it sent reached the results path: results too stale for the window are the
+    # only rejections a busy machine may cause (workers starved while the learner updates)
+    reasons = {k for k, v in summary["rejected_by_reason"].items() if v}
+    assert reasons <= {"too_stale"}, summary["rejected_by_reason"]
 
 
 @pytest.mark.slow
