@@ -44,6 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dfd.learner.metrics import MetricsLog
 from dfd.learner.options import LearnerOptions
 from dfd.learner.service import (
     CHECKPOINT,
@@ -393,7 +394,12 @@ class VirtualCluster:
         heap = [(self.cost.latency_s, w) for w in range(len(self.workers))]  # first θ fetched
         heapq.heapify(heap)
         reason = "budget"
-        with open(run_dir / METRICS, "w", buffering=1 << 16) as metrics:
+        with MetricsLog(
+            run_dir / METRICS,
+            append=False,
+            buffering=1 << 16,
+            tensorboard=self.opts.learner.resolved_tensorboard_dir,
+        ) as metrics:
             written = 0
             while lr.budget_left > 0:
                 t, w = heap[0]
@@ -402,7 +408,7 @@ class VirtualCluster:
                     break
                 self._advance_learner(t)
                 while written < len(self._rows):
-                    metrics.write(json.dumps(self._rows[written]) + "\n")
+                    metrics.write(self._rows[written])
                     written += 1
                 if lr.budget_left <= 0:
                     break
@@ -413,7 +419,7 @@ class VirtualCluster:
                     {"update": lr.update, "eval_update": u, "eval_return": mean, "final": True}
                 )
             for row in self._rows[written:]:
-                metrics.write(json.dumps(row) + "\n")
+                metrics.write(row)
         wall = self._free_at
         save_state(run_dir / CHECKPOINT, lr.to_state(wall))
         summary = lr.summary(wall, reason)

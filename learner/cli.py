@@ -89,6 +89,7 @@ def serve(
     obs_clip: Annotated[float, _opt("obs_clip")] = _D.obs_clip,
     keyframe_every: Annotated[int, _opt("keyframe_every")] = _D.keyframe_every,
     progress: Annotated[str, _opt("progress")] = _D.progress,
+    tensorboard: Annotated[Path | None, _opt("tensorboard")] = None,
     config: Annotated[
         Path | None,
         typer.Option(
@@ -152,6 +153,7 @@ def simulate(
     noise_seed: Annotated[int, _opt("noise_seed")] = _D.noise_seed,
     obs_clip: Annotated[float, _opt("obs_clip")] = _D.obs_clip,
     keyframe_every: Annotated[int, _opt("keyframe_every")] = _D.keyframe_every,
+    tensorboard: Annotated[Path | None, _opt("tensorboard")] = None,
     workers: Annotated[int, typer.Option("--workers", help="Simulated worker processes W.")] = 2,
     envs_per_worker: Annotated[int, _opt("envs_per_worker")] = _D.envs_per_worker,
     speed_spread: Annotated[
@@ -242,7 +244,7 @@ def build_options(values: dict[str, Any]) -> LearnerOptions:
     for key, fn in conv.items():
         if key in v and v[key] is not None:
             v[key] = fn(v[key])
-    for key in ("run_dir", "zenoh_config"):
+    for key in ("run_dir", "zenoh_config", "tensorboard"):
         if v.get(key) in ("", None):
             v[key] = None
         else:

@@ -12,6 +12,7 @@ import ast
 import dataclasses
 import functools
 import inspect
+import os
 import re
 import time
 from dataclasses import dataclass, field
@@ -108,6 +109,9 @@ class LearnerOptions:
     """θ in full every this many updates, sign deltas between (1: always; 500 for a thin link)."""
     progress: str = "auto"
     """Progress display: auto (a bar on a terminal), bar, or log (plain lines)."""
+    tensorboard: Path | None = None
+    """Also write each metrics row's numbers as TensorBoard scalars (step: timesteps) to
+    DIR/RUN_ID; needs the tensorboard extra (pip install 'dfd[tensorboard]')."""
     started_at: float = field(default_factory=time.time, compare=False)
     """Wall-clock start, for the default run id."""
 
@@ -126,6 +130,14 @@ class LearnerOptions:
         if self.run_dir is not None:
             return Path(self.run_dir)
         return Path("runs") / self.resolved_run_id
+
+    @property
+    def resolved_tensorboard_dir(self) -> Path | None:
+        """Where the run's TensorBoard event files go: DIR/RUN_ID (None without --tensorboard),
+        so that one DIR holds many runs side by side and a resumed run finds its own."""
+        if self.tensorboard is None:
+            return None
+        return Path(self.tensorboard) / self.resolved_run_id
 
     @property
     def batch_auto(self) -> bool:
@@ -268,6 +280,8 @@ class LearnerOptions:
             )
         if self.local_workers:
             self.local_connect_endpoint  # noqa: B018 - raises OptionError when impossible
+        if self.tensorboard is not None:
+            _check_tensorboard(Path(self.tensorboard))
         return self
 
     def check_env(self) -> tuple[int, int]:
@@ -310,6 +324,24 @@ class LearnerOptions:
                 continue
             lines.append(f"{f.name.replace('_', '-')} = {_toml_value(value)}")
         return "\n".join(lines) + "\n"
+
+
+def _check_tensorboard(path: Path) -> None:
+    """--tensorboard: the writer library is importable, and DIR is (or can be made) a directory."""
+    try:
+        import tensorboardX  # noqa: F401
+    except ImportError:
+        raise OptionError(
+            "--tensorboard needs the tensorboardX package: pip install 'dfd[tensorboard]' "
+            "(in a checkout: pip install '.[tensorboard]')"
+        ) from None
+    if path.exists() and not path.is_dir():
+        raise OptionError(f"--tensorboard {path}: exists and is not a directory")
+    existing = next((p for p in (path, *path.resolve().parents) if p.exists()), None)
+    if existing is not None and not existing.is_dir():
+        raise OptionError(f"--tensorboard {path}: {existing} is not a directory")
+    if existing is not None and not os.access(existing, os.W_OK | os.X_OK):
+        raise OptionError(f"--tensorboard {path}: {existing} is not writable")
 
 
 def _toml_value(value: Any) -> str:

@@ -57,6 +57,7 @@ from dfd.learner.batcher import (
 )
 from dfd.learner.diagnostics import batch_diagnostics
 from dfd.learner.estimators import estimate
+from dfd.learner.metrics import MetricsLog
 from dfd.learner.optim import make_optimizer
 from dfd.learner.options import LearnerOptions
 from dfd.learner.state import LearnerState, StateError, load_state, save_state
@@ -958,7 +959,12 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
     last_ckpt_update, last_ckpt_t = learner.update, time.monotonic()
     last_theta_t = time.monotonic()
     pending_eval: tuple[int, float] | None = None
-    with open(metrics_path, "a", buffering=1) as metrics:
+    with MetricsLog(
+        metrics_path,
+        append=True,
+        tensorboard=opts.resolved_tensorboard_dir,
+        timesteps=learner.batcher.budget_timesteps,
+    ) as metrics:
         while not stop.event.is_set():
             now = time.monotonic()
             _drain_into(learner, transport, transport.inbox.drain(timeout=0.05), now, kinds)
@@ -975,7 +981,7 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
                 wall = learner.wall_s_before + time.monotonic() - t0
                 row = learner.metrics_row(fields, wall, pending_eval, workers, time.monotonic())
                 pending_eval = None
-                metrics.write(json.dumps(row) + "\n")
+                metrics.write(row)
                 progress.show(row)
                 if (
                     learner.update - last_ckpt_update >= opts.checkpoint_every
@@ -997,10 +1003,7 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
         progress.close()
         for u, mean, _n in learner.completed_evals():
             metrics.write(
-                json.dumps(
-                    {"update": learner.update, "eval_update": u, "eval_return": mean, "final": True}
-                )
-                + "\n"
+                {"update": learner.update, "eval_update": u, "eval_return": mean, "final": True}
             )
     save_state(run_dir / CHECKPOINT, learner.to_state(wall))
     summary = learner.summary(wall, stop.reason)
