@@ -24,9 +24,9 @@ TensorBoard side (`TensorBoardScalars`), in DIR/RUN_ID (`LearnerOptions.resolved
 
 from __future__ import annotations
 
-import itertools
 import json
 import os
+import time
 from collections.abc import Mapping
 from pathlib import Path
 from types import TracebackType
@@ -34,7 +34,6 @@ from typing import Any
 
 FLUSH_S = 1
 """Longest time a written row waits before its event reaches the file."""
-_FILE_SEQ = itertools.count()
 
 
 def scalar_tag(field: str) -> str:
@@ -73,9 +72,10 @@ class TensorBoardScalars:
             str(self.logdir),
             max_queue=1000,
             flush_secs=FLUSH_S,
-            # two starts in one second would otherwise name the same file, and the second
-            # would truncate the first
-            filename_suffix=f".{os.getpid()}.{next(_FILE_SEQ)}",
+            # The name's own clock counts seconds: two starts in one second would name the
+            # same file (the second truncating the first). Nanoseconds keep them apart, and in
+            # the order TensorBoard reads files (by name), which is the order they began.
+            filename_suffix=f".{time.time_ns()}.{os.getpid()}",
         )
         first = self.step + 1 if self.step > 0 else 0
         self._writer.add_event(Event(step=first, session_log=SessionLog(status=SessionLog.START)))
