@@ -221,6 +221,11 @@ def simulate(
         f"{summary['wall_s']:.1f} virtual s ({summary['sim']['physical_s']:.0f} s real), "
         f"final eval {summary['final_eval_return']}"
     )
+    if opts.tensorboard is not None:
+        typer.echo(
+            f"TensorBoard scalars in {opts.resolved_tensorboard_dir} "
+            f"(view: tensorboard --logdir {opts.tensorboard})"
+        )
 
 
 def _is_default(ctx: typer.Context, name: str) -> bool:

@@ -111,7 +111,7 @@ class LearnerOptions:
     """Progress display: auto (a bar on a terminal), bar, or log (plain lines)."""
     tensorboard: Path | None = None
     """Also write each metrics row's numbers as TensorBoard scalars (step: timesteps) to
-    DIR/RUN_ID; needs the tensorboard extra (pip install 'dfd[tensorboard]')."""
+    DIR/RUN_ID; needs tensorboardX, dfd's tensorboard extra."""
     started_at: float = field(default_factory=time.time, compare=False)
     """Wall-clock start, for the default run id."""
 

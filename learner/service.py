@@ -965,6 +965,12 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
         tensorboard=opts.resolved_tensorboard_dir,
         timesteps=learner.batcher.budget_timesteps,
     ) as metrics:
+        if metrics.tensorboard is not None:
+            log.info(
+                "TensorBoard scalars to %s (view: tensorboard --logdir %s)",
+                metrics.tensorboard.logdir,
+                opts.tensorboard,
+            )
         while not stop.event.is_set():
             now = time.monotonic()
             _drain_into(learner, transport, transport.inbox.drain(timeout=0.05), now, kinds)

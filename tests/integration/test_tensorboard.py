@@ -98,6 +98,7 @@ def test_serve_writes_its_rows_as_they_happen_and_a_resume_appends(tmp_path: Pat
         worker.wait()
     assert code == 0, log.read_text()[-3000:]
 
+    assert f"TensorBoard scalars to {logdir} (view: tensorboard --logdir {tb})" in log.read_text()
     rows = metrics_rows(run_dir)
     (old,) = event_files(logdir)
     assert_events_match_rows(scalar_events(old), rows)

@@ -89,6 +89,7 @@ def test_simulate_takes_the_directory_from_its_environment_variable(tmp_path: Pa
         env={**os.environ, "DFD_TENSORBOARD": str(tmp_path / "tb")},
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
+    assert f"TensorBoard scalars in {tmp_path / 'tb' / 'cli'} " in proc.stdout
     rows = assert_run_matches(tmp_path / "tb" / "cli", run)
     assert len(rows) > 10 and any(r["eval_return"] is not None for r in rows)
     assert 'tensorboard = "' in (run / "config.toml").read_text()
