@@ -91,6 +91,7 @@ def serve(
     obs_clip: Annotated[float, _opt("obs_clip")] = _D.obs_clip,
     keyframe_every: Annotated[int, _opt("keyframe_every")] = _D.keyframe_every,
     progress: Annotated[str, _opt("progress")] = _D.progress,
+    tensorboard: Annotated[Path | None, _opt("tensorboard")] = None,
     config: Annotated[
         Path | None,
         typer.Option(
@@ -154,6 +155,7 @@ def simulate(
     noise_seed: Annotated[int, _opt("noise_seed")] = _D.noise_seed,
     obs_clip: Annotated[float, _opt("obs_clip")] = _D.obs_clip,
     keyframe_every: Annotated[int, _opt("keyframe_every")] = _D.keyframe_every,
+    tensorboard: Annotated[Path | None, _opt("tensorboard")] = None,
     workers: Annotated[int, typer.Option("--workers", help="Simulated worker processes W.")] = 2,
     envs_per_worker: Annotated[int, _opt("envs_per_worker")] = _D.envs_per_worker,
     speed_spread: Annotated[
@@ -221,6 +223,11 @@ def simulate(
         f"{summary['wall_s']:.1f} virtual s ({summary['sim']['physical_s']:.0f} s real), "
         f"final eval {summary['final_eval_return']}"
     )
+    if opts.tensorboard is not None:
+        typer.echo(
+            f"TensorBoard scalars in {opts.resolved_tensorboard_dir} "
+            f"(view: tensorboard --logdir {opts.tensorboard})"
+        )
 
 
 _SHELP = option_help(StatusOptions)
@@ -337,7 +344,7 @@ def build_options(values: dict[str, Any]) -> LearnerOptions:
     for key, fn in conv.items():
         if key in v and v[key] is not None:
             v[key] = fn(v[key])
-    for key in ("run_dir", "zenoh_config"):
+    for key in ("run_dir", "zenoh_config", "tensorboard"):
         if v.get(key) in ("", None):
             v[key] = None
         else:

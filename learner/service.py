@@ -57,6 +57,7 @@ from dfd.learner.batcher import (
 )
 from dfd.learner.diagnostics import batch_diagnostics
 from dfd.learner.estimators import estimate
+from dfd.learner.metrics import MetricsLog
 from dfd.learner.optim import make_optimizer
 from dfd.learner.options import LearnerOptions
 from dfd.learner.progress import UpdateRate
@@ -996,7 +997,18 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
         status = learner.learner_status(wall, rate, transport.worker_count)
         transport.set_learner_status(encode_learner_status(status))
 
-    with open(metrics_path, "a", buffering=1) as metrics:
+    with MetricsLog(
+        metrics_path,
+        append=True,
+        tensorboard=opts.resolved_tensorboard_dir,
+        timesteps=learner.batcher.budget_timesteps,
+    ) as metrics:
+        if metrics.tensorboard is not None:
+            log.info(
+                "TensorBoard scalars to %s (view: tensorboard --logdir %s)",
+                metrics.tensorboard.logdir,
+                opts.tensorboard,
+            )
         while not stop.event.is_set():
             now = time.monotonic()
             if now - last_status_t >= LEARNER_STATUS_EVERY_S:
@@ -1016,7 +1028,7 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
                 wall = learner.wall_s_before + time.monotonic() - t0
                 row = learner.metrics_row(fields, wall, pending_eval, workers, time.monotonic())
                 pending_eval = None
-                metrics.write(json.dumps(row) + "\n")
+                metrics.write(row)
                 progress.show(row)
                 if (
                     learner.update - last_ckpt_update >= opts.checkpoint_every
@@ -1038,10 +1050,7 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
         progress.close()
         for u, mean, _n in learner.completed_evals():
             metrics.write(
-                json.dumps(
-                    {"update": learner.update, "eval_update": u, "eval_return": mean, "final": True}
-                )
-                + "\n"
+                {"update": learner.update, "eval_update": u, "eval_return": mean, "final": True}
             )
     save_state(run_dir / CHECKPOINT, learner.to_state(wall))
     summary = learner.summary(wall, stop.reason)
