@@ -85,8 +85,8 @@ services:
     environment:
       <<: *run-env
       # one rollout process per container unless set (`dfd-worker` alone takes one per CPU)
-      DFD_PROCS: ${DFD_PROCS:-1}
-      DFD_ENVS_PER_PROC:
+      DFD_WORKERS: ${DFD_WORKERS:-1}
+      DFD_ENVS_PER_WORKER:
 
 volumes:
   dfd-runs:

@@ -1,7 +1,7 @@
-"""θ bytes per update on a worker host's link, for `dfd-worker --procs P`, router or direct.
+"""θ bytes per update on a worker host's link, for `dfd-worker --workers P`, router or direct.
 
 Two test hosts (network namespaces on one bridge, tests/netns.py): the learner on one, a
-`dfd-worker --procs P` on the other, over TCP. The worker host runs with a /dev/shm of its own
+`dfd-worker --workers P` on the other, over TCP. The worker host runs with a /dev/shm of its own
 (`own_shm`): namespaces otherwise share the machine's, and Zenoh's shared-memory transport would
 carry each θ past the veth (the link then shows a small descriptor per update). Once every
 process of the worker host is counted by the learner, the bytes received on the worker host's
@@ -10,7 +10,7 @@ window of updates, and divided by the updates the learner made meanwhile and by 
 (4·d bytes). Sent bytes (results, statistics, status) are shown beside them.
 
     sudo python bench/host_link_bytes.py                      # P = 1, 2, 8; router and direct
-    sudo python bench/host_link_bytes.py --procs 2 --window-s 30 --env Hopper-v5
+    sudo python bench/host_link_bytes.py --workers 2 --window-s 30 --env Hopper-v5
 
 The learner runs the env's defaults (the paper's policy and N = 40) with a small noise table
 (`--noise-size`, it does not change θ's size). Needs root (namespaces, mounts).
@@ -76,7 +76,7 @@ def param_count(env: str) -> int:
 def measure(
     procs: int, host_link: str, *, env: str, noise_size: int, window_s: float, work: Path
 ) -> dict:
-    """One learner host, one worker host with --procs `procs`; the link's bytes per update."""
+    """One learner host, one worker host with --workers `procs`; the link's bytes per update."""
     run_dir = work / f"run-{procs}-{host_link}"
     with NetnsLab() as lab:
         server, host = lab.add_host("learner"), lab.add_host("whost")
@@ -93,7 +93,7 @@ def measure(
             worker = host.popen(
                 own_shm(
                     _cli("dfd.worker", "--connect", endpoint, "--run-id", "bytes",
-                         "--procs", str(procs), "--host-link", host_link),
+                         "--workers", str(procs), "--host-link", host_link),
                     hostname="whost",
                 ),
                 stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
@@ -125,7 +125,7 @@ def measure(
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--procs", default="1,2,8", help="comma-separated P values")
+    ap.add_argument("--workers", default="1,2,8", help="comma-separated P values")
     ap.add_argument("--host-links", default="direct,router", help="comma-separated modes")
     ap.add_argument("--env", default="Hopper-v5")
     ap.add_argument("--noise-size", type=int, default=2**22)
@@ -142,7 +142,7 @@ def main() -> None:
     print("| P | host link | updates | updates/s | θ rx B/update | ÷ raw θ | tx B/update |")
     print("| ---: | --- | ---: | ---: | ---: | ---: | ---: |")
     with tempfile.TemporaryDirectory(prefix="dfd-bytes-") as tmp:
-        for p in (int(x) for x in args.procs.split(",")):
+        for p in (int(x) for x in args.workers.split(",")):
             links = ["direct"] if p == 1 else args.host_links.split(",")
             for link in links:
                 r = measure(

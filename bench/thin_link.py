@@ -1,7 +1,7 @@
 """The thin-link scenario of tests/integration/test_thin_link.py, longer and repeated.
 
-A worker host (`dfd-worker --procs 2`) behind tbf 1 Mbit/s and a 50 ms one-way delay trains
-Hopper-v5 beside a LAN worker host (`--procs 1`); each row is one run of the test's scenario
+A worker host (`dfd-worker --workers 2`) behind tbf 1 Mbit/s and a 50 ms one-way delay trains
+Hopper-v5 beside a LAN worker host (`--workers 1`); each row is one run of the test's scenario
 (`run_thin_link`, same hosts, same figures) with a longer measuring window: the learner's
 updates/s, the thin host's busy fraction, each host's mean staleness on arrival and share of the
 results, and the bytes received on the thin host's link per update ÷ a raw float32 θ.

@@ -1058,7 +1058,8 @@ class _Progress:
 
 
 def _spawn_local_workers(opts: LearnerOptions, run_id: str) -> subprocess.Popen:
-    """Start `dfd-worker --procs N` on this host (a separate program: learner never imports it)."""
+    """Start `dfd-worker --workers N` on this host (a separate program: the learner never imports
+    the worker)."""
     cmd = [
         sys.executable,
         "-m",
@@ -1067,13 +1068,23 @@ def _spawn_local_workers(opts: LearnerOptions, run_id: str) -> subprocess.Popen:
         opts.local_connect_endpoint,
         "--run-id",
         run_id,
-        "--procs",
+        "--workers",
         str(opts.local_workers),
     ]
     if opts.envs_per_worker:
-        cmd += ["--envs-per-proc", str(opts.envs_per_worker)]
+        cmd += ["--envs-per-worker", str(opts.envs_per_worker)]
     env = dict(os.environ)
-    for k in ("DFD_CONNECT", "DFD_RUN_ID", "DFD_PROCS", "DFD_ENVS_PER_PROC", "DFD_ZENOH_CONFIG"):
+    # The learner's own settings of these are for it, not for the workers it starts (the former
+    # names too: the worker still reads them).
+    for k in (
+        "DFD_CONNECT",
+        "DFD_RUN_ID",
+        "DFD_WORKERS",
+        "DFD_ENVS_PER_WORKER",
+        "DFD_PROCS",
+        "DFD_ENVS_PER_PROC",
+        "DFD_ZENOH_CONFIG",
+    ):
         env.pop(k, None)
     log.info("starting %d local worker process(es)", opts.local_workers)
     return subprocess.Popen(cmd, env=env, stdin=subprocess.DEVNULL, start_new_session=True)

@@ -1,4 +1,10 @@
-"""`dfd-worker`: the command line of a worker (thin: parse, validate, hand over to the service)."""
+"""`dfd-worker`: the command line of a worker (thin: parse, validate, hand over to the service).
+
+Options share their names with `dfd-learner`'s where they mean the same thing (`--envs-per-worker`,
+and `--workers` here for what the learner spawns with `--local-workers`). The names they had
+before, `--procs` and `--envs-per-proc` (`DFD_PROCS`, `DFD_ENVS_PER_PROC`), are still accepted but
+not listed in `--help`.
+"""
 
 from __future__ import annotations
 
@@ -9,7 +15,10 @@ import typer
 
 from dfd.worker.options import WorkerOptionError, WorkerOptions
 
-app = typer.Typer(add_completion=False, help=__doc__)
+app = typer.Typer(
+    add_completion=False,
+    help="Run episodes for a dfd learner; one record per episode goes back to it.",
+)
 _D = WorkerOptions()
 
 
@@ -31,12 +40,55 @@ def _opt(name: str, **kw: Any) -> Any:
     )
 
 
+FORMER_NAMES = {"workers": "procs", "envs_per_worker": "envs_per_proc"}
+"""Option → the name it had before; that flag and its DFD_* variable still work, hidden."""
+
+
+def _former(name: str) -> Any:
+    new = FORMER_NAMES[name]
+    return typer.Option(
+        "--" + new.replace("_", "-"),
+        help=f"Former name of --{name.replace('_', '-')}.",
+        envvar="DFD_" + new.upper(),
+        hidden=True,
+        show_default=False,
+    )
+
+
+_RANK = {"COMMANDLINE": 3, "ENVIRONMENT": 2, "DEFAULT_MAP": 1, "DEFAULT": 0}
+"""Where a value came from (click's ParameterSource names), what wins first."""
+
+
+def _rank(ctx: typer.Context, name: str) -> int:
+    src = ctx.get_parameter_source(name)
+    return 0 if src is None else _RANK.get(src.name, 0)
+
+
+def _resolve_former(ctx: typer.Context, name: str, value: Any, former_value: Any) -> Any:
+    """The value of option `name` given under its name or its former one: the command line over
+    DFD_* variables over the default, as for any option; both at the same level must agree."""
+    if former_value is None:
+        return value
+    former = FORMER_NAMES[name]
+    rank, former_rank = _rank(ctx, name), _rank(ctx, former)
+    if former_rank > rank:
+        return former_value
+    if former_rank == rank and former_value != value:
+        how = "on the command line" if rank == 3 else "as DFD_* variables"
+        raise WorkerOptionError(
+            f"--{name.replace('_', '-')} {value} and --{former.replace('_', '-')} "
+            f"{former_value} (its former name) disagree {how}"
+        )
+    return value
+
+
 @app.command()
 def work(
+    ctx: typer.Context,
     connect: Annotated[str, _opt("connect")] = ",".join(_D.connect),
     run_id: Annotated[str, _opt("run_id")] = _D.run_id,
-    procs: Annotated[int, _opt("procs")] = _D.procs,
-    envs_per_proc: Annotated[int, _opt("envs_per_proc")] = _D.envs_per_proc,
+    workers: Annotated[int, _opt("workers")] = _D.workers,
+    envs_per_worker: Annotated[int, _opt("envs_per_worker")] = _D.envs_per_worker,
     mode: Annotated[str, _opt("mode")] = _D.mode,
     zenoh_config: Annotated[Path | None, _opt("zenoh_config")] = None,
     host_link: Annotated[str, _opt("host_link")] = _D.host_link,
@@ -44,14 +96,16 @@ def work(
     wait_s: Annotated[float, _opt("wait_s")] = _D.wait_s,
     pause_after_s: Annotated[float, _opt("pause_after_s")] = _D.pause_after_s,
     log_level: Annotated[str, _opt("log_level")] = _D.log_level,
+    procs: Annotated[int | None, _former("workers")] = None,
+    envs_per_proc: Annotated[int | None, _former("envs_per_worker")] = None,
 ) -> None:
     """Run episodes for a dfd learner; one record per episode goes back to it."""
     try:
         opts = WorkerOptions(
             connect=tuple(e.strip() for e in connect.split(",") if e.strip()),
             run_id=run_id,
-            procs=procs,
-            envs_per_proc=envs_per_proc,
+            workers=_resolve_former(ctx, "workers", workers, procs),
+            envs_per_worker=_resolve_former(ctx, "envs_per_worker", envs_per_worker, envs_per_proc),
             mode=mode,
             zenoh_config=zenoh_config,
             host_link=host_link,

@@ -59,7 +59,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 DEFAULT_ENVS_PER_PROC = 4
-"""Environments per worker process (the CLI's ``--envs-per-proc``) for envs whose episodes can end
+"""Environments per worker process (the CLI's ``--envs-per-worker``) for envs whose episodes can end
 early. Every env in flight adds to the share of each batch evaluated on an older θ: E envs in flight
 and N results per update make about E/N updates per episode. Those late results are the long
 episodes, which score higher for a reason unrelated to their perturbation (docs/scaling.md), and

@@ -16,19 +16,19 @@ class WorkerOptions:
     """Zenoh endpoint(s) of the learner or of a router, comma separated (e.g. tcp/HOST:7447)."""
     run_id: str = ""
     """Run to work for; default: the one run that answers at --connect."""
-    procs: int = 0
+    workers: int = 0
     """Worker processes to run on this host, each busy on one CPU; they share one noise table (0:
     one per CPU this program may use: its CPU affinity, capped by a cgroup CPU quota)."""
-    envs_per_proc: int = 0
-    """Envs each process steps in lockstep with one batched forward pass (0: the default, 16, or 32
-    for envs whose episodes always run to the time limit, such as HalfCheetah-v5)."""
+    envs_per_worker: int = 0
+    """Envs each worker process steps in lockstep with one batched forward pass (0: the default, 4,
+    or 32 for envs whose episodes always run to the time limit, such as HalfCheetah-v5)."""
     mode: str = "client"
-    """Zenoh session mode of a process that connects on its own (--procs 1, --host-link direct):
+    """Zenoh session mode of a process that connects on its own (--workers 1, --host-link direct):
     client (of the learner or a router) or peer; the host router is always a router."""
     zenoh_config: Path | None = None
     """Zenoh JSON5 config file (TLS, auth, ...); the flags above override it."""
     host_link: str = "router"
-    """How --procs N > 1 reach --connect: router (this process runs a Zenoh router, the host's one
+    """How --workers N > 1 reach --connect: router (this process runs a Zenoh router, the host's one
     link upstream, and the rollout processes are its clients over a unix socket, so each θ crosses
     the host's link once) or direct (every process opens its own link: N copies of each θ)."""
     seed: int | None = None
@@ -43,10 +43,10 @@ class WorkerOptions:
     def validate(self) -> WorkerOptions:
         if not self.connect:
             raise WorkerOptionError("--connect needs at least one endpoint, e.g. tcp/HOST:7447")
-        if self.procs < 0:
-            raise WorkerOptionError(f"--procs must be >= 0, got {self.procs}")
-        if self.envs_per_proc < 0:
-            raise WorkerOptionError(f"--envs-per-proc must be >= 0, got {self.envs_per_proc}")
+        if self.workers < 0:
+            raise WorkerOptionError(f"--workers must be >= 0, got {self.workers}")
+        if self.envs_per_worker < 0:
+            raise WorkerOptionError(f"--envs-per-worker must be >= 0, got {self.envs_per_worker}")
         if self.mode not in ("client", "peer"):
             raise WorkerOptionError(f"--mode must be client or peer, not {self.mode!r}")
         if self.host_link not in ("router", "direct"):

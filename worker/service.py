@@ -118,7 +118,7 @@ def _build_engine(cfg: RunConfig, noise: NoiseTable, opts: WorkerOptions, seed: 
         spec=spec,
         noise=noise,
         sigma=cfg.sigma,
-        num_envs=opts.envs_per_proc or default_envs_per_proc(cfg.env_id, cfg.env_kwargs),
+        num_envs=opts.envs_per_worker or default_envs_per_proc(cfg.env_id, cfg.env_kwargs),
         seed=seed,
         antithetic=cfg.method == "es",
     )
@@ -382,7 +382,7 @@ def _cgroup_cpu_quota(root: str = "/sys/fs/cgroup") -> float | None:
 
 
 def run(opts: WorkerOptions) -> int:
-    """`dfd-worker`: one process, or `--procs N` spawned processes sharing one noise table.
+    """`dfd-worker`: one process, or `--workers N` spawned processes sharing one noise table.
 
     With N > 1 and --host-link router (the default), this process runs the host router, the
     host's one Zenoh link upstream, and the N processes are its clients; it closes the router
@@ -400,7 +400,7 @@ def run(opts: WorkerOptions) -> int:
 
 
 def _run(opts: WorkerOptions) -> int:
-    n_procs = opts.procs or usable_cpus()
+    n_procs = opts.workers or usable_cpus()
     if n_procs <= 1:
         stop = threading.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):

@@ -198,8 +198,8 @@ def learner_cmd(
 def worker_cmd(connect: str, run_id: str, envs: int = 2, seed: int | None = None) -> list[str]:
     seed_args = ("--seed", str(seed)) if seed is not None else ()
     return cli(
-        "dfd-worker", "--connect", connect, "--run-id", run_id, "--procs", "1",
-        "--envs-per-proc", str(envs), *seed_args, "--wait-s", "60",
+        "dfd-worker", "--connect", connect, "--run-id", run_id, "--workers", "1",
+        "--envs-per-worker", str(envs), *seed_args, "--wait-s", "60",
     )  # fmt: skip
 
 

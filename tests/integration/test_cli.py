@@ -109,9 +109,9 @@ def test_serve_with_local_workers_and_a_late_worker(tmp_path):
                 "dfd-worker",
                 "--connect",
                 f"tcp/127.0.0.1:{port}",
-                "--procs",
+                "--workers",
                 "1",
-                "--envs-per-proc",
+                "--envs-per-worker",
                 "2",
             ),
             stdout=(tmp_path / "late.log").open("w"),
@@ -175,7 +175,7 @@ def test_serve_with_local_workers_and_a_late_worker(tmp_path):
     # waited for their reports; the late one's may not have been sent yet)
     status = summary["worker_status"]
     assert set(status) <= set(summary["results_by_worker"]), status
-    # the local ones run the worker's default; the late one: --envs-per-proc 2
+    # the local ones run the worker's default; the late one: --envs-per-worker 2
     local = [w for w in status.values() if w["envs"] == DEFAULT_ENVS_PER_PROC]
     assert len(local) == 2, status
     assert all(0.0 <= w["busy"] <= 1.0 and w["peak_rss_mib"] > 20 for w in status.values())

@@ -1,4 +1,4 @@
-"""`dfd-worker --procs N`: one Zenoh link upstream per host, through the router in its parent.
+"""`dfd-worker --workers N`: one Zenoh link upstream per host, through the router in its parent.
 
 Real learner, real `dfd-worker` processes, real TCP on 127.0.0.1. The count of the host's links is
 read from the kernel: established TCP connections whose remote port is the learner's
@@ -54,7 +54,7 @@ def links_to(port: int) -> int:
 
 def worker(tmp_path: Path, connect: str, *extra: str, name: str = "worker") -> subprocess.Popen:
     return subprocess.Popen(
-        cli("dfd-worker", "--connect", connect, "--run-id", "test", "--envs-per-proc", "2",
+        cli("dfd-worker", "--connect", connect, "--run-id", "test", "--envs-per-worker", "2",
             "--wait-s", "60", *extra),
         stdout=(tmp_path / f"{name}.log").open("w"),
         stderr=subprocess.STDOUT,
@@ -98,7 +98,7 @@ def test_procs_of_a_host_share_one_link_through_its_router(tmp_path, host_link, 
     port = free_port()
     opts = learner_options(tmp_path, port, total_timesteps=10**9, policy="linear")
     learner = LearnerThread(opts).start()
-    proc = worker(tmp_path, f"tcp/127.0.0.1:{port}", "--procs", "3", "--host-link", host_link)
+    proc = worker(tmp_path, f"tcp/127.0.0.1:{port}", "--workers", "3", "--host-link", host_link)
     log = tmp_path / "worker.log"
     try:
         assert wait_for(
@@ -127,7 +127,7 @@ def test_the_host_router_goes_on_sigterm_and_its_processes_when_it_is_killed(tmp
     port = free_port()
     log = tmp_path / "worker.log"
     for sig in (signal.SIGTERM, signal.SIGKILL):
-        proc = worker(tmp_path, f"tcp/127.0.0.1:{port}", "--procs", "2")
+        proc = worker(tmp_path, f"tcp/127.0.0.1:{port}", "--workers", "2")
         try:
             assert wait_for(lambda: log.read_text().count("waiting for the learner") >= 2, 60), (
                 log.read_text()
@@ -188,7 +188,7 @@ def test_the_host_router_connects_with_the_shipped_secure_configs(tmp_path, secu
         stderr=subprocess.STDOUT,
         start_new_session=True,
     )  # fmt: skip
-    proc = worker(tmp_path, endpoint, "--procs", "2", "--zenoh-config", str(worker_cfg))
+    proc = worker(tmp_path, endpoint, "--workers", "2", "--zenoh-config", str(worker_cfg))
     try:
         assert wait_for(lambda: any(m["workers"] == 2 for m in rows(run_dir)), timeout=120), (
             tmp_path / "worker.log"

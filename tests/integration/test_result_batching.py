@@ -55,7 +55,7 @@ def test_results_are_batched_and_all_reach_the_learner(tmp_path, caplog, monkeyp
         eval_every=10**6,
     )
     learner = LearnerThread(opts).start()
-    worker = WorkerThread(worker_options(port, envs_per_proc=4, seed=1)).start()
+    worker = WorkerThread(worker_options(port, envs_per_worker=4, seed=1)).start()
     try:
         metrics = tmp_path / "run" / "metrics.jsonl"
         assert wait_for(lambda: metrics.exists() and len(metrics.read_text().splitlines()) > 30,

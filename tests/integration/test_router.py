@@ -36,12 +36,21 @@ def test_learner_and_workers_as_clients_of_a_router(tmp_path):
     try:
         endpoint = (f"tcp/127.0.0.1:{port}",)
         opts = learner_options(
-            tmp_path, port, mode="client", listen=(), connect=endpoint, total_timesteps=20_000,
-            batch_size=20, policy="linear", eval_episodes=2, eval_every=2,
+            tmp_path,
+            port,
+            mode="client",
+            listen=(),
+            connect=endpoint,
+            total_timesteps=20_000,
+            batch_size=20,
+            policy="linear",
+            eval_episodes=2,
+            eval_every=2,
         )
         learner = LearnerThread(opts).start()
         workers = [
-            WorkerThread(worker_options(port, envs_per_proc=2, seed=i), i).start() for i in range(2)
+            WorkerThread(worker_options(port, envs_per_worker=2, seed=i), i).start()
+            for i in range(2)
         ]
         try:
             assert learner.join(timeout=600) == 0  # only a hang: about 5 s on an idle machine

@@ -186,7 +186,7 @@ def test_lost_corrupted_and_garbled_deltas_end_in_a_verified_theta(tmp_path):
     spoil = {3: "drop", 12: "flip", 21: "truncate"}  # apart: each ends in its own keyframe
     relay = LossyRelay(port, relay_port, Keys("test"), Keys("lossy"), spoil)
     probe = Probe(relay_port, Keys("lossy"))
-    worker = WorkerThread(worker_options(port, envs_per_proc=4, seed=1)).start()
+    worker = WorkerThread(worker_options(port, envs_per_worker=4, seed=1)).start()
     try:
         assert learner.join(240) == 0
         update, theta = _final_theta(opts.resolved_run_dir)
@@ -215,7 +215,7 @@ def test_a_late_joiner_and_a_restarted_learner_end_in_a_verified_theta(tmp_path)
     port = free_port()
     opts = learner_options(tmp_path, port, total_timesteps=10**9, **TRAIN)
     first = LearnerThread(opts).start()
-    worker = WorkerThread(worker_options(port, envs_per_proc=4, seed=2)).start()
+    worker = WorkerThread(worker_options(port, envs_per_worker=4, seed=2)).start()
     probe = None
     second = None
     try:
@@ -238,7 +238,7 @@ def test_a_late_joiner_and_a_restarted_learner_end_in_a_verified_theta(tmp_path)
         second = LearnerThread(
             learner_options(tmp_path, port, total_timesteps=budget, resume=True, **TRAIN)
         ).start()
-        worker = WorkerThread(worker_options(port, envs_per_proc=4, seed=3)).start()
+        worker = WorkerThread(worker_options(port, envs_per_worker=4, seed=3)).start()
         assert second.join(240) == 0
         new_update, new_theta = _final_theta(run_dir)
         new_incarnation = load_state(run_dir / "checkpoint.npz").incarnation

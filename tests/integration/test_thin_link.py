@@ -1,7 +1,7 @@
 """A worker host behind a thin link trains beside a worker host on the LAN.
 
 Three test hosts (network namespaces on one bridge, tests/netns.py): the learner, a LAN worker
-host (`dfd-worker --procs 1`) and a thin worker host (`dfd-worker --procs 2`, so its processes
+host (`dfd-worker --workers 1`) and a thin worker host (`dfd-worker --workers 2`, so its processes
 share the host router's one link) whose link is shaped both ways by tc: tbf at 1 Mbit/s and a
 50 ms one-way delay (netem below the tbf; on a kernel without sch_netem, a relay on the thin host
 that holds each direction 50 ms, `tests.netns.DELAY_PROXY`, and the figures say which). Both
@@ -99,7 +99,7 @@ def run_thin_link(
             return host.popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
 
     def worker(host: Host, connect: str, procs: int) -> subprocess.Popen:
-        argv = cli("dfd-worker", "--connect", connect, "--run-id", RUN_ID, "--procs", str(procs),
+        argv = cli("dfd-worker", "--connect", connect, "--run-id", RUN_ID, "--workers", str(procs),
                    "--host-link", host_link)  # fmt: skip
         return start(host, own_shm(argv, hostname=host.name), f"worker-{host.name}")
 

@@ -56,7 +56,7 @@ def test_learner_and_two_workers_train(tmp_path, method, budget, threshold):
     )
     learner = LearnerThread(opts).start()
     workers = [
-        WorkerThread(worker_options(port, envs_per_proc=2, seed=10 * i), i).start()
+        WorkerThread(worker_options(port, envs_per_worker=2, seed=10 * i), i).start()
         for i in range(2)
     ]
     try:

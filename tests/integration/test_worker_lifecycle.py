@@ -32,7 +32,7 @@ def _worker(tmp_path, port: int, *extra: str) -> subprocess.Popen:
             f"tcp/127.0.0.1:{port}",
             "--run-id",
             "test",
-            "--procs",
+            "--workers",
             "1",
             *extra,
         ),
@@ -46,7 +46,7 @@ def _worker(tmp_path, port: int, *extra: str) -> subprocess.Popen:
 @pytest.mark.parametrize("procs", ["1", "2"])
 def test_worker_without_learner_waits_and_exits_on_signal(tmp_path, sig, procs):
     port = free_port()
-    proc = _worker(tmp_path, port, "--procs", procs)
+    proc = _worker(tmp_path, port, "--workers", procs)
     try:
         assert wait_for(
             lambda: "waiting for the learner" in (tmp_path / "worker.log").read_text(),
@@ -74,7 +74,7 @@ def test_worker_gives_up_after_wait_s(tmp_path):
 @pytest.mark.slow
 def test_worker_started_before_the_learner_joins_when_it_comes(tmp_path):
     port = free_port()
-    proc = _worker(tmp_path, port, "--envs-per-proc", "2")
+    proc = _worker(tmp_path, port, "--envs-per-worker", "2")
     try:
         assert wait_for(
             lambda: "waiting for the learner" in (tmp_path / "worker.log").read_text(),
@@ -128,7 +128,7 @@ def test_worker_pauses_while_the_learner_is_gone_and_resumes_with_it(tmp_path):
     learner = subprocess.Popen(
         learner_cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
     )
-    worker = _worker(tmp_path, port, "--envs-per-proc", "2", "--pause-after-s", "3")
+    worker = _worker(tmp_path, port, "--envs-per-worker", "2", "--pause-after-s", "3")
     wlog = tmp_path / "worker.log"
     try:
         assert wait_for(lambda: " on run " in wlog.read_text(), timeout=WAIT_S), wlog.read_text()
@@ -175,8 +175,8 @@ def test_a_worker_whose_noise_table_differs_refuses_the_run(tmp_path):
     bad.tofile(noise_dir / f"dfd-noise-{opts.noise_seed}-{opts.noise_size}.f32")
     learner = LearnerThread(opts).start()
     proc = subprocess.Popen(
-        cli("dfd-worker", "--connect", f"tcp/127.0.0.1:{port}", "--run-id", "test", "--procs", "1",
-            "--wait-s", "60"),
+        cli("dfd-worker", "--connect", f"tcp/127.0.0.1:{port}", "--run-id", "test",
+            "--workers", "1", "--wait-s", "60"),
         stdout=(tmp_path / "worker.log").open("w"),
         stderr=subprocess.STDOUT,
         start_new_session=True,

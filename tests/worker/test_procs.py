@@ -1,4 +1,4 @@
-"""`dfd-worker` runs one rollout process per CPU it may use unless --procs says otherwise."""
+"""`dfd-worker` runs one rollout process per CPU it may use unless --workers says otherwise."""
 
 from __future__ import annotations
 
@@ -10,10 +10,10 @@ from dfd.worker import service
 from dfd.worker.options import WorkerOptionError, WorkerOptions
 
 
-def test_procs_zero_is_the_default_and_negative_is_refused():
-    assert WorkerOptions().validate().procs == 0
-    with pytest.raises(WorkerOptionError, match="--procs"):
-        WorkerOptions(procs=-1).validate()
+def test_workers_zero_is_the_default_and_negative_is_refused():
+    assert WorkerOptions().validate().workers == 0
+    with pytest.raises(WorkerOptionError, match="--workers"):
+        WorkerOptions(workers=-1).validate()
 
 
 @pytest.mark.parametrize(

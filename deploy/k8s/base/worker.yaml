@@ -11,7 +11,7 @@ data:
   DFD_CONNECT: tcp/dfd-router:7447
   DFD_RUN_ID: hopper-dfd
   # Rollout processes per pod; match the pod's CPU request.
-  DFD_PROCS: "1"
+  DFD_WORKERS: "1"
 ---
 apiVersion: apps/v1
 kind: Deployment
