@@ -45,6 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from dfd.learner.options import LearnerOptions
+from dfd.learner.progress import Progress
 from dfd.learner.service import (
     CHECKPOINT,
     CONFIG,
@@ -393,7 +394,10 @@ class VirtualCluster:
         heap = [(self.cost.latency_s, w) for w in range(len(self.workers))]  # first θ fetched
         heapq.heapify(heap)
         reason = "budget"
-        with open(run_dir / METRICS, "w", buffering=1 << 16) as metrics:
+        with (
+            Progress(self.opts.learner.progress, self.opts.learner.total_timesteps) as progress,
+            open(run_dir / METRICS, "w", buffering=1 << 16) as metrics,
+        ):
             written = 0
             while lr.budget_left > 0:
                 t, w = heap[0]
@@ -403,11 +407,13 @@ class VirtualCluster:
                 self._advance_learner(t)
                 while written < len(self._rows):
                     metrics.write(json.dumps(self._rows[written]) + "\n")
+                    progress.show(self._rows[written])
                     written += 1
                 if lr.budget_left <= 0:
                     break
                 heapq.heapreplace(heap, (self._step_worker(self.workers[w], t), w))
             self._advance_learner(self._free_at)
+            progress.close()
             for u, mean, _n in lr.completed_evals():
                 self._rows.append(
                     {"update": lr.update, "eval_update": u, "eval_return": mean, "final": True}

@@ -152,6 +152,7 @@ def simulate(
     noise_seed: Annotated[int, _opt("noise_seed")] = _D.noise_seed,
     obs_clip: Annotated[float, _opt("obs_clip")] = _D.obs_clip,
     keyframe_every: Annotated[int, _opt("keyframe_every")] = _D.keyframe_every,
+    progress: Annotated[str, _opt("progress")] = _D.progress,
     workers: Annotated[int, typer.Option("--workers", help="Simulated worker processes W.")] = 2,
     envs_per_worker: Annotated[int, _opt("envs_per_worker")] = _D.envs_per_worker,
     speed_spread: Annotated[
@@ -185,7 +186,7 @@ def simulate(
 
     try:
         values = {k: v for k, v in ctx.params.items() if k not in _SIM_ONLY}
-        opts = build_options({**values, "progress": "log"})
+        opts = build_options(values)
         opts.validate()
         opts.check_env()
         if workers < 1:

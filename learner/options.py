@@ -107,7 +107,8 @@ class LearnerOptions:
     keyframe_every: int = 1
     """θ in full every this many updates, sign deltas between (1: always; 500 for a thin link)."""
     progress: str = "auto"
-    """Progress display: auto (a bar on a terminal), bar, or log (plain lines)."""
+    """Progress display: auto (a bar when stderr is a terminal, else a log line every 5 s), bar
+    or log."""
     started_at: float = field(default_factory=time.time, compare=False)
     """Wall-clock start, for the default run id."""
 

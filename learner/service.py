@@ -59,6 +59,7 @@ from dfd.learner.diagnostics import batch_diagnostics
 from dfd.learner.estimators import estimate
 from dfd.learner.optim import make_optimizer
 from dfd.learner.options import LearnerOptions
+from dfd.learner.progress import Progress
 from dfd.learner.state import LearnerState, StateError, load_state, save_state
 from dfd.protocol.codec import ThetaMessage, encode_theta
 from dfd.protocol.delta import DEFAULT_CHUNK, ThetaDelta, apply_delta, encode_delta, quantize_delta
@@ -884,7 +885,7 @@ def serve(opts: LearnerOptions, *, stop: threading.Event | None = None) -> int:
 
     from dfd.learner.transport import OBS, RESULTS, STATUS, open_learner_transport
 
-    workers_proc: subprocess.Popen | None = None
+    workers_proc: tuple[subprocess.Popen, threading.Thread] | None = None
     try:
         with open_learner_transport(
             keys,
@@ -917,7 +918,7 @@ def serve(opts: LearnerOptions, *, stop: threading.Event | None = None) -> int:
         for sig, h in old_handlers.items():
             signal.signal(sig, h)
         if workers_proc is not None:
-            _stop_local_workers(workers_proc)
+            _stop_local_workers(*workers_proc)
     return 0
 
 
@@ -954,11 +955,13 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
     opts = learner.opts
     t0 = time.monotonic()
     metrics_path = run_dir / METRICS
-    progress = _Progress(opts.progress, opts.total_timesteps)
     last_ckpt_update, last_ckpt_t = learner.update, time.monotonic()
     last_theta_t = time.monotonic()
     pending_eval: tuple[int, float] | None = None
-    with open(metrics_path, "a", buffering=1) as metrics:
+    with (
+        Progress(opts.progress, opts.total_timesteps) as progress,
+        open(metrics_path, "a", buffering=1) as metrics,
+    ):
         while not stop.event.is_set():
             now = time.monotonic()
             _drain_into(learner, transport, transport.inbox.drain(timeout=0.05), now, kinds)
@@ -994,7 +997,7 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
             # pending results (a resumed run uses it), not away with the process.
             _drain_into(learner, transport, transport.inbox.drain(), time.monotonic(), kinds)
         wall = learner.wall_s_before + time.monotonic() - t0
-        progress.close()
+        progress.close()  # what follows prints below the bar's last state
         for u, mean, _n in learner.completed_evals():
             metrics.write(
                 json.dumps(
@@ -1016,48 +1019,9 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
     )
 
 
-class _Progress:
-    """A one-line progress bar on a terminal; a plain log line every few seconds otherwise."""
-
-    def __init__(self, mode: str, total: int) -> None:
-        self.bar = mode == "bar" or (mode == "auto" and sys.stderr.isatty())
-        self.total = total
-        self.t0 = time.monotonic()
-        self.last = 0.0
-        self.last_eval = None
-        self.n = 0
-
-    def show(self, row: dict) -> None:
-        self.n += 1
-        if row.get("eval_return") is not None:
-            self.last_eval = row["eval_return"]
-        now = time.monotonic()
-        interval = 0.2 if self.bar else 5.0
-        if now - self.last < interval:
-            return
-        self.last = now
-        frac = min(1.0, row["timesteps"] / self.total)
-        ups = self.n / max(1e-9, now - self.t0)
-        ev = "-" if self.last_eval is None else f"{self.last_eval:.1f}"
-        text = (
-            f"{row['timesteps']:>11,d}/{self.total:,d} steps  u={row['update']}  "
-            f"{ups:.2f} upd/s  eval {ev}  workers {row['workers']}"
-        )
-        if self.bar:
-            width = 24
-            filled = int(frac * width)
-            sys.stderr.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {frac:6.1%} {text}\x1b[K")
-            sys.stderr.flush()
-        else:
-            log.info("%s", text)
-
-    def close(self) -> None:
-        if self.bar:
-            sys.stderr.write("\n")
-            sys.stderr.flush()
-
-
-def _spawn_local_workers(opts: LearnerOptions, run_id: str) -> subprocess.Popen:
+def _spawn_local_workers(
+    opts: LearnerOptions, run_id: str
+) -> tuple[subprocess.Popen, threading.Thread]:
     """Start `dfd-worker --workers N` on this host (a separate program: the learner never imports
     the worker)."""
     cmd = [
@@ -1087,18 +1051,44 @@ def _spawn_local_workers(opts: LearnerOptions, run_id: str) -> subprocess.Popen:
     ):
         env.pop(k, None)
     log.info("starting %d local worker process(es)", opts.local_workers)
-    return subprocess.Popen(cmd, env=env, stdin=subprocess.DEVNULL, start_new_session=True)
+    proc = subprocess.Popen(
+        cmd,
+        env=env,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
+    output = threading.Thread(
+        target=_forward_lines, args=(proc.stdout,), name="local-workers-output", daemon=True
+    )
+    output.start()
+    return proc, output
 
 
-def _stop_local_workers(proc: subprocess.Popen, grace_s: float = 10.0) -> None:
+def _forward_lines(source) -> None:
+    """Copy the local workers' output to this process's stderr line by line, so that it goes
+    through a live progress bar (printed above it) instead of tearing it."""
+    with source:
+        for line in iter(source.readline, b""):
+            try:
+                sys.stderr.write(line.decode("utf-8", "replace"))
+                sys.stderr.flush()
+            except (OSError, ValueError):  # stderr closed: the output is lost, the pipe drained
+                pass
+
+
+def _stop_local_workers(
+    proc: subprocess.Popen, output: threading.Thread, grace_s: float = 10.0
+) -> None:
     try:
         proc.wait(timeout=grace_s)
-        return
     except subprocess.TimeoutExpired:
-        pass
-    proc.send_signal(signal.SIGTERM)
-    try:
-        proc.wait(timeout=5.0)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=5.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    # their last lines (a rollout process of theirs may still hold the pipe: bounded)
+    output.join(timeout=2.0)
