@@ -14,6 +14,7 @@ from typing import Annotated, Any
 
 import typer
 
+from dfd.learner.figures import fmt_count, fmt_return, fmt_sig
 from dfd.learner.options import (
     LearnerOptions,
     OptionError,
@@ -216,9 +217,9 @@ def simulate(
         model = measure(sim, **extra)
     summary = run_sim(dataclasses.replace(sim, cost=model))
     typer.echo(
-        f"{summary['updates']} updates, {summary['timesteps']} timesteps in "
-        f"{summary['wall_s']:.1f} virtual s ({summary['sim']['physical_s']:.0f} s real), "
-        f"final eval {summary['final_eval_return']}"
+        f"{fmt_count(summary['updates'])} updates, {fmt_count(summary['timesteps'])} timesteps "
+        f"in {fmt_sig(summary['wall_s'])} virtual s ({fmt_sig(summary['sim']['physical_s'])} s "
+        f"real), final eval {fmt_return(summary['final_eval_return'])}"
     )
 
 

@@ -20,6 +20,8 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any, TextIO
 
+from dfd.learner.figures import fmt_count, fmt_return, fmt_sig
+
 log = logging.getLogger(__name__)
 
 LOG_EVERY_S = 5.0
@@ -161,10 +163,10 @@ class Progress:
     def _fields(self) -> dict[str, str]:
         rate = self.rate()
         return {
-            "steps": f"{self.timesteps:,d}/{self.total:,d}",
-            "updates": f"{self.updates:,d}",
-            "eval": "-" if self.last_eval is None else f"{self.last_eval:.1f}",
-            "rate": "-" if rate is None else f"{rate:,.0f}",
+            "steps": f"{fmt_count(self.timesteps)}/{fmt_count(self.total)}",
+            "updates": fmt_count(self.updates),
+            "eval": fmt_return(self.last_eval),
+            "rate": fmt_sig(rate),
             "workers": str(self.workers),
         }
 

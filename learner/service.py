@@ -57,6 +57,7 @@ from dfd.learner.batcher import (
 )
 from dfd.learner.diagnostics import batch_diagnostics
 from dfd.learner.estimators import estimate
+from dfd.learner.figures import fmt_count, fmt_return, fmt_sig
 from dfd.learner.optim import make_optimizer
 from dfd.learner.options import LearnerOptions
 from dfd.learner.progress import Progress
@@ -1009,13 +1010,13 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
     summary = learner.summary(wall, stop.reason)
     write_summary(run_dir, summary)
     log.info(
-        "run %s ended (%s): %d updates, %d timesteps, %.0f env steps/s, final eval %s",
+        "run %s ended (%s): %s updates, %s timesteps, %s env steps/s, final eval %s",
         learner.run_config.run_id,
         stop.reason,
-        learner.update,
-        summary["timesteps"],
-        summary["env_steps_per_s"],
-        summary["final_eval_return"],
+        fmt_count(learner.update),
+        fmt_count(summary["timesteps"]),
+        fmt_sig(summary["env_steps_per_s"]),
+        fmt_return(summary["final_eval_return"]),
     )
 
 

@@ -88,5 +88,10 @@ def test_bar_on_a_terminal_and_sigint_gives_the_terminal_back(tmp_path):
     assert re.search(r"\d+ updates", plain) and "env steps/s" in plain and "2 workers" in plain
     # what was logged meanwhile came through whole: the workers' lines and the learner's last
     assert re.search(r"worker\[\d+\] INFO worker \S+ on run run: InvertedPendulum-v5", plain)
-    assert re.search(r"run run ended \(SIGINT\): \d+ updates", plain), plain[-2000:]
+    ended = re.search(r"run run ended \(SIGINT\): [\d,]+ updates, .*", plain)
+    assert ended, plain[-2000:]
+    # its figures rounded: a rate to 3 significant figures, the return to one decimal
+    assert re.search(
+        r"[\d,]+ timesteps, [\d,.]+ env steps/s, final eval (-|-?\d+\.\d)\s*$", ended[0]
+    )
     assert re.search(r"worker \S+ exits: \d+ episodes", plain), plain[-2000:]

@@ -199,6 +199,11 @@ def test_simulate_command_writes_a_run(tmp_path: Path) -> None:
     assert proc.returncode == 0, proc.stderr[-2000:]
     summary = json.loads((run / "summary.json").read_text())
     assert summary["sim"]["workers"] == 3 and summary["timesteps"] >= 3000
+    # what it prints is rounded (summary.json keeps every digit)
+    final = summary["final_eval_return"]
+    line = proc.stdout.strip().splitlines()[-1]
+    assert line.startswith(f"{summary['updates']:,d} updates, {summary['timesteps']:,d} timesteps")
+    assert line.endswith(f"final eval {final:.1f}"), line
     bad = subprocess.run(
         [
             sys.executable,
