@@ -14,7 +14,7 @@ from typing import Annotated, Any
 
 import typer
 
-from dfd.learner.figures import fmt_count, fmt_return, fmt_sig
+from dfd.learner.figures import fmt_count, fmt_sig
 from dfd.learner.options import (
     LearnerOptions,
     OptionError,
@@ -215,11 +215,14 @@ def simulate(
             raise typer.Exit(2) from None
     else:
         model = measure(sim, **extra)
+    from dfd.learner.service import describe_final_eval, log_final_eval
+
     summary = run_sim(dataclasses.replace(sim, cost=model))
+    log_final_eval(summary)
     typer.echo(
         f"{fmt_count(summary['updates'])} updates, {fmt_count(summary['timesteps'])} timesteps "
         f"in {fmt_sig(summary['wall_s'])} virtual s ({fmt_sig(summary['sim']['physical_s'])} s "
-        f"real), final eval {fmt_return(summary['final_eval_return'])}"
+        f"real), final eval {describe_final_eval(summary)}"
     )
 
 

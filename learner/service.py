@@ -58,6 +58,7 @@ from dfd.learner.batcher import (
 from dfd.learner.diagnostics import batch_diagnostics
 from dfd.learner.estimators import estimate
 from dfd.learner.figures import fmt_count, fmt_return, fmt_sig
+from dfd.learner.final_eval import MIN_EVALS, FinalEval, final_eval
 from dfd.learner.optim import make_optimizer
 from dfd.learner.options import LearnerOptions
 from dfd.learner.progress import Progress
@@ -629,14 +630,14 @@ class Learner:
             out.append((u, mean, len(returns)))
         return out
 
+    def final_eval(self) -> FinalEval:
+        """The mean evaluation over the run's final span (learner/final_eval.py)."""
+        return final_eval(
+            ((ts, m) for (_u, ts, m) in self.eval_history), self.batcher.budget_timesteps
+        )
+
     def final_eval_return(self) -> float | None:
-        if not self.eval_history:
-            return None
-        cutoff = 0.95 * self.batcher.budget_timesteps
-        tail = [m for (_u, ts, m) in self.eval_history if ts >= cutoff]
-        if not tail:
-            tail = [self.eval_history[-1][2]]
-        return float(np.mean(tail))
+        return self.final_eval().mean
 
     # ------------------------------------------------------------------ run directory rows
     def metrics_row(
@@ -664,6 +665,7 @@ class Learner:
     def summary(self, wall_s: float, stop_reason: str) -> dict:
         """summary.json's contents at the end of a run."""
         timesteps = self.batcher.budget_timesteps
+        final = self.final_eval()
         return {
             "env": self.opts.env,
             "method": self.opts.method,
@@ -674,7 +676,11 @@ class Learner:
             "theta_skipped": self.theta_skipped,
             "wall_s": round(wall_s, 3),
             "env_steps_per_s": timesteps / wall_s if wall_s > 0 else 0.0,
-            "final_eval_return": self.final_eval_return(),
+            "final_eval_return": final.mean,
+            "final_eval_count": final.count,
+            "final_eval_from_timesteps": final.from_timesteps,
+            "final_eval_to_timesteps": final.to_timesteps,
+            "final_eval_too_few": final.too_few,
             "reward_shift": self.reward_shift,
             "policy": self.spec.kind,
             "discarded": self.batcher.discarded_total,
@@ -1009,6 +1015,7 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
     save_state(run_dir / CHECKPOINT, learner.to_state(wall))
     summary = learner.summary(wall, stop.reason)
     write_summary(run_dir, summary)
+    log_final_eval(summary)
     log.info(
         "run %s ended (%s): %s updates, %s timesteps, %s env steps/s, final eval %s",
         learner.run_config.run_id,
@@ -1016,8 +1023,33 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
         fmt_count(learner.update),
         fmt_count(summary["timesteps"]),
         fmt_sig(summary["env_steps_per_s"]),
-        fmt_return(summary["final_eval_return"]),
+        describe_final_eval(summary),
     )
+
+
+def describe_final_eval(summary: dict) -> str:
+    """summary.json's final evaluation for a person: `2847.3 (mean of 5 evaluations in
+    timesteps 2,000,000-3,000,000)`."""
+    return (
+        f"{fmt_return(summary['final_eval_return'])} (mean of {summary['final_eval_count']} "
+        f"evaluations in timesteps {fmt_count(summary['final_eval_from_timesteps'])}-"
+        f"{fmt_count(summary['final_eval_to_timesteps'])})"
+    )
+
+
+def log_final_eval(summary: dict) -> None:
+    """A warning when the final evaluation averages fewer than MIN_EVALS evaluations."""
+    if summary["final_eval_too_few"]:
+        log.warning(
+            "final eval: %d evaluation(s) in timesteps %s-%s, fewer than %d: %s",
+            summary["final_eval_count"],
+            fmt_count(summary["final_eval_from_timesteps"]),
+            fmt_count(summary["final_eval_to_timesteps"]),
+            MIN_EVALS,
+            "no final eval"
+            if summary["final_eval_return"] is None
+            else "the mean of those is a weak estimate",
+        )
 
 
 def _spawn_local_workers(

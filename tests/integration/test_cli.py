@@ -51,6 +51,10 @@ SUMMARY_FIELDS = {
     "wall_s",
     "env_steps_per_s",
     "final_eval_return",
+    "final_eval_count",
+    "final_eval_from_timesteps",
+    "final_eval_to_timesteps",
+    "final_eval_too_few",
     "reward_shift",
     "discarded",
     "rejected",
@@ -165,6 +169,14 @@ def test_serve_with_local_workers_and_a_late_worker(tmp_path):
     assert summary["env"] == "InvertedPendulum-v5" and summary["method"] == "dfd"
     assert summary["stop_reason"] == "SIGINT" and summary["completed"] is False
     assert summary["updates"] == rows[-1]["update"]
+    # the final eval averages the evaluations of the run's final span (here all of it: < 1M)
+    assert summary["final_eval_from_timesteps"] == 0
+    assert summary["final_eval_to_timesteps"] == summary["timesteps"]
+    # (metrics.jsonl names at most one evaluation per update: the count can be larger)
+    evals = [m["eval_return"] for m in metrics if m.get("eval_return") is not None]
+    assert summary["final_eval_count"] >= len(evals) > 0
+    assert summary["final_eval_return"] is not None
+    assert summary["final_eval_too_few"] is (summary["final_eval_count"] < 3)
     assert max(m["workers"] for m in rows) == 3, "the late worker never joined"
     # its records were used: it reports results sent, and the learner counted them
     sent = re.findall(r"exits: \d+ episodes, (\d+) results sent", late_out)

@@ -92,6 +92,8 @@ def test_bar_on_a_terminal_and_sigint_gives_the_terminal_back(tmp_path):
     assert ended, plain[-2000:]
     # its figures rounded: a rate to 3 significant figures, the return to one decimal
     assert re.search(
-        r"[\d,]+ timesteps, [\d,.]+ env steps/s, final eval (-|-?\d+\.\d)\s*$", ended[0]
+        r"[\d,]+ timesteps, [\d,.]+ env steps/s, final eval (-|-?\d+\.\d) "
+        r"\(mean of \d+ evaluations in timesteps 0-[\d,]+\)\s*$",
+        ended[0],
     )
     assert re.search(r"worker \S+ exits: \d+ episodes", plain), plain[-2000:]

@@ -203,7 +203,10 @@ def test_simulate_command_writes_a_run(tmp_path: Path) -> None:
     final = summary["final_eval_return"]
     line = proc.stdout.strip().splitlines()[-1]
     assert line.startswith(f"{summary['updates']:,d} updates, {summary['timesteps']:,d} timesteps")
-    assert line.endswith(f"final eval {final:.1f}"), line
+    assert line.endswith(
+        f"final eval {final:.1f} (mean of {summary['final_eval_count']} evaluations in "
+        f"timesteps 0-{summary['timesteps']:,d})"
+    ), line
     bad = subprocess.run(
         [
             sys.executable,
