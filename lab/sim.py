@@ -44,8 +44,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dfd.learner.display import Progress
 from dfd.learner.options import LearnerOptions
-from dfd.learner.progress import Progress
 from dfd.learner.service import (
     CHECKPOINT,
     CONFIG,

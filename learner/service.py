@@ -56,12 +56,12 @@ from dfd.learner.batcher import (
     auto_batch_size,
 )
 from dfd.learner.diagnostics import batch_diagnostics
+from dfd.learner.display import Progress
 from dfd.learner.estimators import estimate
 from dfd.learner.figures import fmt_count, fmt_return, fmt_sig
 from dfd.learner.final_eval import MIN_EVALS, FinalEval, final_eval
 from dfd.learner.optim import make_optimizer
 from dfd.learner.options import LearnerOptions
-from dfd.learner.progress import Progress
 from dfd.learner.state import LearnerState, StateError, load_state, save_state
 from dfd.protocol.codec import ThetaMessage, encode_theta
 from dfd.protocol.delta import DEFAULT_CHUNK, ThetaDelta, apply_delta, encode_delta, quantize_delta

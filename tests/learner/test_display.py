@@ -1,4 +1,4 @@
-"""learner/progress.py: the bar on a terminal, plain lines elsewhere, and a terminal given back."""
+"""learner/display.py: the bar on a terminal, plain lines elsewhere, and a terminal given back."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import logging
 
 import pytest
 
-from dfd.learner import progress as progress_mod
-from dfd.learner.progress import Progress
+from dfd.learner import display as display_mod
+from dfd.learner.display import Progress
 
 HIDE, SHOW = "\x1b[?25l", "\x1b[?25h"
 
@@ -46,12 +46,12 @@ def root_handler():
 
 def test_log_mode_writes_a_plain_line_every_few_seconds(caplog):
     clock = Clock()
-    caplog.set_level(logging.INFO, logger=progress_mod.__name__)
+    caplog.set_level(logging.INFO, logger=display_mod.__name__)
     with Progress("log", 10_000, stream=io.StringIO(), clock=clock) as p:
         assert not p.bar
         for row in rows(12, clock, evals={3: 12.345}):
             p.show(row)
-    lines = [r.getMessage() for r in caplog.records if r.name == progress_mod.__name__]
+    lines = [r.getMessage() for r in caplog.records if r.name == display_mod.__name__]
     # rows at t = 1..12 s: shown at 1, 6 and 11 (every LOG_EVERY_S = 5 s)
     assert len(lines) == 3, lines
     assert lines[0] == "100/10,000 steps (1.0%), 1 updates, eval -, - env steps/s, 2 workers"
@@ -75,7 +75,7 @@ def test_the_rate_is_over_the_latest_seconds():
     assert p.rate() == pytest.approx(100.0)
     # then twice as fast: after a window's worth of rows only the new pace counts
     ts = 3000
-    for _ in range(int(progress_mod.RATE_WINDOW_S) + 2):
+    for _ in range(int(display_mod.RATE_WINDOW_S) + 2):
         clock.t += 1.0
         ts += 200
         p.show({"update": 99, "timesteps": ts, "eval_return": None, "workers": 2})
