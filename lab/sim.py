@@ -44,6 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dfd.learner.display import Progress
 from dfd.learner.metrics import MetricsLog
 from dfd.learner.options import LearnerOptions
 from dfd.learner.service import (
@@ -394,12 +395,15 @@ class VirtualCluster:
         heap = [(self.cost.latency_s, w) for w in range(len(self.workers))]  # first θ fetched
         heapq.heapify(heap)
         reason = "budget"
-        with MetricsLog(
-            run_dir / METRICS,
-            append=False,
-            buffering=1 << 16,
-            tensorboard=self.opts.learner.resolved_tensorboard_dir,
-        ) as metrics:
+        with (
+            Progress(self.opts.learner.progress, self.opts.learner.total_timesteps) as progress,
+            MetricsLog(
+                run_dir / METRICS,
+                append=False,
+                buffering=1 << 16,
+                tensorboard=self.opts.learner.resolved_tensorboard_dir,
+            ) as metrics,
+        ):
             written = 0
             while lr.budget_left > 0:
                 t, w = heap[0]
@@ -409,11 +413,13 @@ class VirtualCluster:
                 self._advance_learner(t)
                 while written < len(self._rows):
                     metrics.write(self._rows[written])
+                    progress.show(self._rows[written])
                     written += 1
                 if lr.budget_left <= 0:
                     break
                 heapq.heapreplace(heap, (self._step_worker(self.workers[w], t), w))
             self._advance_learner(self._free_at)
+            progress.close()
             for u, mean, _n in lr.completed_evals():
                 self._rows.append(
                     {"update": lr.update, "eval_update": u, "eval_return": mean, "final": True}

@@ -14,6 +14,7 @@ from typing import Annotated, Any
 
 import typer
 
+from dfd.learner.figures import fmt_count, fmt_sig
 from dfd.learner.options import (
     LearnerOptions,
     OptionError,
@@ -156,6 +157,7 @@ def simulate(
     obs_clip: Annotated[float, _opt("obs_clip")] = _D.obs_clip,
     keyframe_every: Annotated[int, _opt("keyframe_every")] = _D.keyframe_every,
     tensorboard: Annotated[Path | None, _opt("tensorboard")] = None,
+    progress: Annotated[str, _opt("progress")] = _D.progress,
     workers: Annotated[int, typer.Option("--workers", help="Simulated worker processes W.")] = 2,
     envs_per_worker: Annotated[int, _opt("envs_per_worker")] = _D.envs_per_worker,
     speed_spread: Annotated[
@@ -189,7 +191,7 @@ def simulate(
 
     try:
         values = {k: v for k, v in ctx.params.items() if k not in _SIM_ONLY}
-        opts = build_options({**values, "progress": "log"})
+        opts = build_options(values)
         opts.validate()
         opts.check_env()
         if workers < 1:
@@ -217,11 +219,14 @@ def simulate(
             raise typer.Exit(2) from None
     else:
         model = measure(sim, **extra)
+    from dfd.learner.service import describe_final_eval, log_final_eval
+
     summary = run_sim(dataclasses.replace(sim, cost=model))
+    log_final_eval(summary)
     typer.echo(
-        f"{summary['updates']} updates, {summary['timesteps']} timesteps in "
-        f"{summary['wall_s']:.1f} virtual s ({summary['sim']['physical_s']:.0f} s real), "
-        f"final eval {summary['final_eval_return']}"
+        f"{fmt_count(summary['updates'])} updates, {fmt_count(summary['timesteps'])} timesteps "
+        f"in {fmt_sig(summary['wall_s'])} virtual s ({fmt_sig(summary['sim']['physical_s'])} s "
+        f"real), final eval {describe_final_eval(summary)}"
     )
     if opts.tensorboard is not None:
         typer.echo(

@@ -56,7 +56,10 @@ from dfd.learner.batcher import (
     auto_batch_size,
 )
 from dfd.learner.diagnostics import batch_diagnostics
+from dfd.learner.display import Progress
 from dfd.learner.estimators import estimate
+from dfd.learner.figures import fmt_count, fmt_return, fmt_sig
+from dfd.learner.final_eval import MIN_EVALS, FinalEval, final_eval
 from dfd.learner.metrics import MetricsLog
 from dfd.learner.optim import make_optimizer
 from dfd.learner.options import LearnerOptions
@@ -636,14 +639,14 @@ class Learner:
             out.append((u, mean, len(returns)))
         return out
 
+    def final_eval(self) -> FinalEval:
+        """The mean evaluation over the run's final span (learner/final_eval.py)."""
+        return final_eval(
+            ((ts, m) for (_u, ts, m) in self.eval_history), self.batcher.budget_timesteps
+        )
+
     def final_eval_return(self) -> float | None:
-        if not self.eval_history:
-            return None
-        cutoff = 0.95 * self.batcher.budget_timesteps
-        tail = [m for (_u, ts, m) in self.eval_history if ts >= cutoff]
-        if not tail:
-            tail = [self.eval_history[-1][2]]
-        return float(np.mean(tail))
+        return self.final_eval().mean
 
     # ------------------------------------------------------------------ run directory rows
     def metrics_row(
@@ -692,6 +695,7 @@ class Learner:
     def summary(self, wall_s: float, stop_reason: str) -> dict:
         """summary.json's contents at the end of a run."""
         timesteps = self.batcher.budget_timesteps
+        final = self.final_eval()
         return {
             "env": self.opts.env,
             "method": self.opts.method,
@@ -702,7 +706,11 @@ class Learner:
             "theta_skipped": self.theta_skipped,
             "wall_s": round(wall_s, 3),
             "env_steps_per_s": timesteps / wall_s if wall_s > 0 else 0.0,
-            "final_eval_return": self.final_eval_return(),
+            "final_eval_return": final.mean,
+            "final_eval_count": final.count,
+            "final_eval_from_timesteps": final.from_timesteps,
+            "final_eval_to_timesteps": final.to_timesteps,
+            "final_eval_too_few": final.too_few,
             "reward_shift": self.reward_shift,
             "policy": self.spec.kind,
             "discarded": self.batcher.discarded_total,
@@ -914,7 +922,7 @@ def serve(opts: LearnerOptions, *, stop: threading.Event | None = None) -> int:
 
     from dfd.learner.transport import OBS, RESULTS, STATUS, open_learner_transport
 
-    workers_proc: subprocess.Popen | None = None
+    workers_proc: tuple[subprocess.Popen, threading.Thread] | None = None
     try:
         with open_learner_transport(
             keys,
@@ -947,7 +955,7 @@ def serve(opts: LearnerOptions, *, stop: threading.Event | None = None) -> int:
         for sig, h in old_handlers.items():
             signal.signal(sig, h)
         if workers_proc is not None:
-            _stop_local_workers(workers_proc)
+            _stop_local_workers(*workers_proc)
     return 0
 
 
@@ -984,7 +992,6 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
     opts = learner.opts
     t0 = time.monotonic()
     metrics_path = run_dir / METRICS
-    progress = _Progress(opts.progress, opts.total_timesteps)
     last_ckpt_update, last_ckpt_t = learner.update, time.monotonic()
     last_theta_t = time.monotonic()
     pending_eval: tuple[int, float] | None = None
@@ -997,12 +1004,15 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
         status = learner.learner_status(wall, rate, transport.worker_count)
         transport.set_learner_status(encode_learner_status(status))
 
-    with MetricsLog(
-        metrics_path,
-        append=True,
-        tensorboard=opts.resolved_tensorboard_dir,
-        timesteps=learner.batcher.budget_timesteps,
-    ) as metrics:
+    with (
+        Progress(opts.progress, opts.total_timesteps) as progress,
+        MetricsLog(
+            metrics_path,
+            append=True,
+            tensorboard=opts.resolved_tensorboard_dir,
+            timesteps=learner.batcher.budget_timesteps,
+        ) as metrics,
+    ):
         if metrics.tensorboard is not None:
             log.info(
                 "TensorBoard scalars to %s (view: tensorboard --logdir %s)",
@@ -1047,7 +1057,7 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
             # pending results (a resumed run uses it), not away with the process.
             _drain_into(learner, transport, transport.inbox.drain(), time.monotonic(), kinds)
         wall = learner.wall_s_before + time.monotonic() - t0
-        progress.close()
+        progress.close()  # what follows prints below the bar's last state
         for u, mean, _n in learner.completed_evals():
             metrics.write(
                 {"update": learner.update, "eval_update": u, "eval_return": mean, "final": True}
@@ -1055,60 +1065,48 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
     save_state(run_dir / CHECKPOINT, learner.to_state(wall))
     summary = learner.summary(wall, stop.reason)
     write_summary(run_dir, summary)
+    log_final_eval(summary)
     log.info(
-        "run %s ended (%s): %d updates, %d timesteps, %.0f env steps/s, final eval %s",
+        "run %s ended (%s): %s updates, %s timesteps, %s env steps/s, final eval %s",
         learner.run_config.run_id,
         stop.reason,
-        learner.update,
-        summary["timesteps"],
-        summary["env_steps_per_s"],
-        summary["final_eval_return"],
+        fmt_count(learner.update),
+        fmt_count(summary["timesteps"]),
+        fmt_sig(summary["env_steps_per_s"]),
+        describe_final_eval(summary),
     )
 
 
-class _Progress:
-    """A one-line progress bar on a terminal; a plain log line every few seconds otherwise."""
+def describe_final_eval(summary: dict) -> str:
+    """summary.json's final evaluation for a person: `2847.3 (mean of 5 evaluations in
+    timesteps 2,000,000-3,000,000)`."""
+    return (
+        f"{fmt_return(summary['final_eval_return'])} (mean of {summary['final_eval_count']} "
+        f"evaluations in timesteps {fmt_count(summary['final_eval_from_timesteps'])}-"
+        f"{fmt_count(summary['final_eval_to_timesteps'])})"
+    )
 
-    def __init__(self, mode: str, total: int) -> None:
-        self.bar = mode == "bar" or (mode == "auto" and sys.stderr.isatty())
-        self.total = total
-        self.t0 = time.monotonic()
-        self.last = 0.0
-        self.last_eval = None
-        self.n = 0
 
-    def show(self, row: dict) -> None:
-        self.n += 1
-        if row.get("eval_return") is not None:
-            self.last_eval = row["eval_return"]
-        now = time.monotonic()
-        interval = 0.2 if self.bar else 5.0
-        if now - self.last < interval:
-            return
-        self.last = now
-        frac = min(1.0, row["timesteps"] / self.total)
-        ups = self.n / max(1e-9, now - self.t0)
-        ev = "-" if self.last_eval is None else f"{self.last_eval:.1f}"
-        text = (
-            f"{row['timesteps']:>11,d}/{self.total:,d} steps  u={row['update']}  "
-            f"{ups:.2f} upd/s  eval {ev}  workers {row['workers']}"
+def log_final_eval(summary: dict) -> None:
+    """A warning when the final evaluation averages fewer than MIN_EVALS evaluations."""
+    if summary["final_eval_too_few"]:
+        log.warning(
+            "final eval: %d evaluation(s) in timesteps %s-%s, fewer than %d: %s",
+            summary["final_eval_count"],
+            fmt_count(summary["final_eval_from_timesteps"]),
+            fmt_count(summary["final_eval_to_timesteps"]),
+            MIN_EVALS,
+            "no final eval"
+            if summary["final_eval_return"] is None
+            else "the mean of those is a weak estimate",
         )
-        if self.bar:
-            width = 24
-            filled = int(frac * width)
-            sys.stderr.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {frac:6.1%} {text}\x1b[K")
-            sys.stderr.flush()
-        else:
-            log.info("%s", text)
-
-    def close(self) -> None:
-        if self.bar:
-            sys.stderr.write("\n")
-            sys.stderr.flush()
 
 
-def _spawn_local_workers(opts: LearnerOptions, run_id: str) -> subprocess.Popen:
-    """Start `dfd-worker --procs N` on this host (a separate program: learner never imports it)."""
+def _spawn_local_workers(
+    opts: LearnerOptions, run_id: str
+) -> tuple[subprocess.Popen, threading.Thread]:
+    """Start `dfd-worker --workers N` on this host (a separate program: the learner never imports
+    the worker)."""
     cmd = [
         sys.executable,
         "-m",
@@ -1117,27 +1115,63 @@ def _spawn_local_workers(opts: LearnerOptions, run_id: str) -> subprocess.Popen:
         opts.local_connect_endpoint,
         "--run-id",
         run_id,
-        "--procs",
+        "--workers",
         str(opts.local_workers),
     ]
     if opts.envs_per_worker:
-        cmd += ["--envs-per-proc", str(opts.envs_per_worker)]
+        cmd += ["--envs-per-worker", str(opts.envs_per_worker)]
     env = dict(os.environ)
-    for k in ("DFD_CONNECT", "DFD_RUN_ID", "DFD_PROCS", "DFD_ENVS_PER_PROC", "DFD_ZENOH_CONFIG"):
+    # The learner's own settings of these are for it, not for the workers it starts (the former
+    # names too: the worker still reads them).
+    for k in (
+        "DFD_CONNECT",
+        "DFD_RUN_ID",
+        "DFD_WORKERS",
+        "DFD_ENVS_PER_WORKER",
+        "DFD_PROCS",
+        "DFD_ENVS_PER_PROC",
+        "DFD_ZENOH_CONFIG",
+    ):
         env.pop(k, None)
     log.info("starting %d local worker process(es)", opts.local_workers)
-    return subprocess.Popen(cmd, env=env, stdin=subprocess.DEVNULL, start_new_session=True)
+    proc = subprocess.Popen(
+        cmd,
+        env=env,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
+    output = threading.Thread(
+        target=_forward_lines, args=(proc.stdout,), name="local-workers-output", daemon=True
+    )
+    output.start()
+    return proc, output
 
 
-def _stop_local_workers(proc: subprocess.Popen, grace_s: float = 10.0) -> None:
+def _forward_lines(source) -> None:
+    """Copy the local workers' output to this process's stderr line by line, so that it goes
+    through a live progress bar (printed above it) instead of tearing it."""
+    with source:
+        for line in iter(source.readline, b""):
+            try:
+                sys.stderr.write(line.decode("utf-8", "replace"))
+                sys.stderr.flush()
+            except (OSError, ValueError):  # stderr closed: the output is lost, the pipe drained
+                pass
+
+
+def _stop_local_workers(
+    proc: subprocess.Popen, output: threading.Thread, grace_s: float = 10.0
+) -> None:
     try:
         proc.wait(timeout=grace_s)
-        return
     except subprocess.TimeoutExpired:
-        pass
-    proc.send_signal(signal.SIGTERM)
-    try:
-        proc.wait(timeout=5.0)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=5.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    # their last lines (a rollout process of theirs may still hold the pipe: bounded)
+    output.join(timeout=2.0)
