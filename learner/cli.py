@@ -221,6 +221,145 @@ def simulate(
     )
 
 
+@app.command()
+def sweep(
+    file: Annotated[
+        Path | None,
+        typer.Argument(
+            help="TOML file: [grid] (option = [values]), [options] (option = value), and "
+            "optionally out, jobs, simulate; the command line wins."
+        ),
+    ] = None,
+    out: Annotated[
+        Path | None, typer.Option(help="Sweep directory: OUT/<env>/<method>/.../s<seed> per cell.")
+    ] = None,
+    env: Annotated[str | None, typer.Option(help="Envs to vary, comma separated.")] = None,
+    method: Annotated[
+        str | None, typer.Option(help="Methods to vary, comma separated (dfd,fd,es).")
+    ] = None,
+    seed: Annotated[
+        str | None, typer.Option(help="Seeds to vary, comma separated; 124-133 is a range.")
+    ] = None,
+    grid: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--grid", help="Vary any option: NAME=V1,V2,... (repeatable; NAME as its flag)."
+        ),
+    ] = None,
+    set_: Annotated[
+        list[str] | None,
+        typer.Option("--set", help="Fix an option for every cell: NAME=VALUE (repeatable)."),
+    ] = None,
+    jobs: Annotated[int | None, typer.Option(help="Cells run at once (default 1).")] = None,
+    simulate: Annotated[
+        bool | None,
+        typer.Option(
+            "--simulate/--serve",
+            help="Run cells with `simulate` (virtual time) instead of `serve` with 2 local "
+            "workers (default --serve; --set local-workers=N).",
+        ),
+    ] = None,
+    dry_run: Annotated[
+        bool, typer.Option(help="Print each cell's state and command line; run nothing.")
+    ] = False,
+) -> None:
+    """Run a grid of training runs, one run directory per cell; finished cells are skipped and
+    interrupted ones resume from their checkpoints, so the same command continues a sweep."""
+    from dfd.lab.sweep import SweepError, parse_assignment, parse_values, run_sweep, sweep_options
+
+    try:
+        given = (("env", env), ("method", method), ("seed", seed))
+        varied = [(k, parse_values(k, v)) for k, v in given if v is not None]
+        varied += [parse_assignment(g, many=True) for g in grid or []]
+        fixed = [parse_assignment(x, many=False) for x in set_ or []]
+        opts = sweep_options(
+            file=file, out=out, grid=varied, fixed=fixed, jobs=jobs, simulate=simulate
+        )
+        code = run_sweep(opts, report=lambda line: typer.echo(line, err=False), dry_run=dry_run)
+    except SweepError as exc:
+        typer.echo(f"dfd-learner: error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    raise typer.Exit(code)
+
+
+_RUN_DIRS = typer.Argument(
+    help="Run directories, or directories holding them (e.g. a sweep's OUT).", show_default=False
+)
+
+
+@app.command()
+def table(
+    runs: Annotated[list[Path], _RUN_DIRS],
+    final_steps: Annotated[
+        str, typer.Option(help="Table 1 averages the evaluations of the final this many timesteps.")
+    ] = "1e6",
+) -> None:
+    """Print the paper's Table 1 (final evaluation return) and Table 2 (updates) as Markdown."""
+    from dfd.lab.report import tables
+    from dfd.lab.runs import RunError, find_runs
+
+    try:
+        window = parse_count(final_steps)
+        typer.echo(tables(find_runs(runs), final_steps=window), nl=False)
+    except (RunError, OptionError) as exc:
+        typer.echo(f"dfd-learner: error: {exc}", err=True)
+        raise typer.Exit(2) from None
+
+
+@app.command()
+def plot(
+    runs: Annotated[list[Path], _RUN_DIRS],
+    out: Annotated[
+        Path, typer.Option(help="File stem: writes STEM.png and STEM.svg.", show_default=False)
+    ],
+    first_steps: Annotated[
+        str, typer.Option(help="Score 0 per env: the lowest run average over the first this many.")
+    ] = "1e6",
+    final_steps: Annotated[
+        str, typer.Option(help="Score 1 per env: the highest run average over the final this many.")
+    ] = "1e6",
+    points: Annotated[int, typer.Option(help="Points per curve (timesteps grid).")] = 100,
+    reps: Annotated[int, typer.Option(help="Bootstrap replications per interval.")] = 2000,
+) -> None:
+    """Draw the paper's Fig. 1 (IQM of normalized scores, 95% stratified bootstrap CIs, per env
+    and aggregated) and the raw return curves; needs the plots extra."""
+    missing = [m for m in ("matplotlib", "rliable") if not _importable(m)]
+    if missing:
+        typer.echo(
+            f"dfd-learner: error: plot needs {' and '.join(missing)}: "
+            "pip install 'dfd[plots]' (the plots extra)",
+            err=True,
+        )
+        raise typer.Exit(2)
+    from dfd.lab.report import plot as draw
+    from dfd.lab.runs import RunError, find_runs
+
+    try:
+        if points < 2 or reps < 1:
+            raise OptionError("--points must be >= 2 and --reps >= 1")
+        paths = draw(
+            find_runs(runs),
+            out,
+            first_steps=parse_count(first_steps),
+            final_steps=parse_count(final_steps),
+            points=points,
+            reps=reps,
+        )
+    except (RunError, OptionError, ValueError) as exc:
+        typer.echo(f"dfd-learner: error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    for p in paths:
+        typer.echo(f"wrote {p} ({p.stat().st_size:,} bytes)")
+
+
+def _importable(module: str) -> bool:
+    try:
+        __import__(module)
+    except ImportError:
+        return False
+    return True
+
+
 def _is_default(ctx: typer.Context, name: str) -> bool:
     """Whether an option kept its default (neither the command line nor a DFD_* variable set it)."""
     src = ctx.get_parameter_source(name)
