@@ -226,7 +226,7 @@ def sweep(
     file: Annotated[
         Path | None,
         typer.Argument(
-            help="TOML file: [grid] (option = [values]), [options] (option = value), and "
+            help="TOML file: \\[grid] (option = list of values), \\[options] (option = value), "
             "optionally out, jobs, simulate; the command line wins."
         ),
     ] = None,
@@ -263,8 +263,11 @@ def sweep(
         bool, typer.Option(help="Print each cell's state and command line; run nothing.")
     ] = False,
 ) -> None:
-    """Run a grid of training runs, one run directory per cell; finished cells are skipped and
-    interrupted ones resume from their checkpoints, so the same command continues a sweep."""
+    """Run a grid of training runs (env × method × seed × options), a run directory per cell.
+
+    Finished cells are skipped and interrupted ones resume from their checkpoints, so the same
+    command continues a stopped sweep.
+    """
     from dfd.lab.sweep import SweepError, parse_assignment, parse_values, run_sweep, sweep_options
 
     try:
@@ -321,8 +324,11 @@ def plot(
     points: Annotated[int, typer.Option(help="Points per curve (timesteps grid).")] = 100,
     reps: Annotated[int, typer.Option(help="Bootstrap replications per interval.")] = 2000,
 ) -> None:
-    """Draw the paper's Fig. 1 (IQM of normalized scores, 95% stratified bootstrap CIs, per env
-    and aggregated) and the raw return curves; needs the plots extra."""
+    """Draw the paper's Fig. 1 and the raw return curves as PNG and SVG (the plots extra).
+
+    Fig. 1: per env and aggregated, the IQM over seeds of min-max normalized scores with 95%
+    stratified bootstrap confidence intervals (rliable).
+    """
     missing = [m for m in ("matplotlib", "rliable") if not _importable(m)]
     if missing:
         typer.echo(
