@@ -17,6 +17,20 @@ max_pending × 32 bytes. Pending results are held as numpy columns (`ResultColum
 `add_columns` takes a whole message at the cost of a few array operations, and a move to a newer
 update scans the pending updates once (an array minimum) before dropping anything.
 
+Batches in episode-start order (`order="start"`, dfd only). In arrival order, the results an
+update takes are the episodes that happened to *finish* in its window: right after θ_k is
+broadcast the short ones come back, the long ones one or more updates later, so each θ's
+perturbations are split across batches by length, and a batch compares short episodes of one θ
+with long ones of another. With many episodes in flight per result an update takes (E/N ≈ 1,
+every result delayed) that removes the contrast between perturbations that survive and those
+that fall within one θ's results. In start order a θ's results wait until all of them are back
+and then enter one batch together. The caller says when that is (`close_through`: the learner
+knows it from each worker's results, which come in the order the worker finished them); every
+pending result of a closed θ is *released*, and an update takes all released results (whole θ,
+however many). Before the first θ is closed, batches are taken in arrival order. The cost: a θ's
+results are used only after its longest episode, so updates come about once per longest
+episode duration, with batches as large as the episodes started meanwhile.
+
 Default window, DEFAULT_MAX_STALENESS = 50. A result arrives about one episode after its θ was
 broadcast, and in one mean episode duration a cluster running E episodes at once completes about
 E/N updates, so an episode c times the mean length comes back stale by about c·E/N updates, plus
@@ -49,6 +63,8 @@ DEFAULT_EVAL_UPDATES = 64
 """Distinct updates whose evaluation returns are tracked at once."""
 DEFAULT_EVAL_EPISODES = 1024
 """Evaluation returns kept per update."""
+ORDERS = ("arrival", "start")
+"""How batches are formed: in arrival order, or whole θ at a time once their episodes are back."""
 
 
 class ThetaWindow:
@@ -395,7 +411,12 @@ class Batcher:
         max_staleness: int = DEFAULT_MAX_STALENESS,
         method: str = "dfd",
         max_pending: int | None = None,
+        order: str = "arrival",
     ) -> None:
+        if order not in ORDERS:
+            raise ValueError(f"unknown order {order!r}; expected one of {ORDERS}")
+        if order == "start" and method != "dfd":
+            raise ValueError("order='start' needs method dfd (fd and es use current results only)")
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         if max_staleness < 0:
@@ -418,6 +439,9 @@ class Batcher:
         """Batches taken."""
         self.taken = 0
         """Results handed out in batches."""
+        self.order = order
+        self._closed = -1
+        """order="start": every update <= this is closed (its pending results are released)."""
 
     def resize(self, batch_size: int) -> None:
         """Use `batch_size` results per batch from the next `take` on; pending results stay.
@@ -508,19 +532,46 @@ class Batcher:
         """
         if current_update is not None:
             self._advance(current_update)
+        if self.order == "start" and self._closed >= 0:
+            return self.released() > 0
         return len(self._pending) >= self.batch_size
+
+    def released(self) -> int:
+        """order="start": pending results whose θ is closed (all pending in arrival order)."""
+        if self.order == "arrival":
+            return len(self._pending)
+        return int(np.count_nonzero(self._pending.updates() <= self._closed))
+
+    @property
+    def closed(self) -> int:
+        """order="start": the newest closed update (-1: none yet)."""
+        return self._closed
+
+    def close_through(self, update: int) -> None:
+        """order="start": every episode evaluated on θ of `update` or older is back; their
+        pending results are released (never undone: a later, smaller value is ignored)."""
+        if self.order == "start":
+            self._closed = max(self._closed, int(update))
 
     def take(self, current_update: int) -> ResultColumns:
         """Exactly `batch_size` results in arrival order; the rest stay for the next update.
 
+        order="start": once a θ is closed, every released result (whole θ, however many);
+        before, the arrival-order batch.
         A sequence of `Result` (held as columns, which the estimators read directly).
         """
         self._advance(current_update)
-        if len(self._pending) < self.batch_size:
+        if not self.ready():
             raise RuntimeError(
                 f"batch not ready: {len(self._pending)} of {self.batch_size} results pending"
+                + (f", {self.released()} released" if self._closed >= 0 else "")
             )
-        batch = self._pending.pop(self.batch_size)
+        if self.order == "start" and self._closed >= 0:
+            mask = self._pending.updates() <= self._closed
+            batch = self._pending.view().select(mask)
+            self._pending.keep(~mask)
+        else:
+            batch = self._pending.pop(self.batch_size)
         self.batches += 1
         self.taken += len(batch)
         return batch

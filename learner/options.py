@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from dfd.learner.batcher import DEFAULT_MAX_STALENESS
+from dfd.learner.batcher import DEFAULT_MAX_STALENESS, ORDERS
 from dfd.learner.estimators import REFERENCES
 from dfd.protocol.policy import INIT_SCHEMES
 
@@ -50,6 +50,9 @@ class LearnerOptions:
     """With --batch-size auto: N = max(--batch-min, this × the envs in flight workers report)."""
     batch_min: int = 40
     """With --batch-size auto: the smallest N (also N until workers have reported)."""
+    batch_order: str = "arrival"
+    """dfd: arrival (results in the order they come) or start (each θ's results together, once
+    the episodes in flight when it was replaced are back)."""
     sigma: float = 0.02
     """Perturbation scale σ: workers evaluate θ + σε."""
     reference: str = "auto"
@@ -243,6 +246,14 @@ class LearnerOptions:
         need(
             self.method != "es" or self.initial_batch_size % 2 == 0,
             f"--batch-size must be even for es (antithetic pairs), got {self.initial_batch_size}",
+        )
+        need(
+            self.batch_order in ORDERS,
+            f"--batch-order must be one of {', '.join(ORDERS)}, not {self.batch_order!r}",
+        )
+        need(
+            self.batch_order == "arrival" or self.method == "dfd",
+            f"--batch-order start needs --method dfd, not {self.method}",
         )
         need(
             0 < self.batch_per_env < float("inf"),

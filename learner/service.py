@@ -29,6 +29,7 @@ memory and every result counted (summary.json `rejected_by_reason`, the batcher'
 
 from __future__ import annotations
 
+import heapq
 import json
 import logging
 import math
@@ -39,7 +40,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from itertools import chain
@@ -164,7 +165,7 @@ class Learner:
         self.reward_shift = o.resolved_reward_shift
         self.window = ThetaWindow(o.max_staleness)
         self.window.push(self.update, self.theta)
-        self.batcher = Batcher(o.initial_batch_size, o.max_staleness, o.method)
+        self.batcher = Batcher(o.initial_batch_size, o.max_staleness, o.method, order=o.batch_order)
         self.evals = EvalTracker()
         self.obs_stat = RunningStat(self.spec.obs_dim)
         self.obs_snapshot = (
@@ -181,6 +182,12 @@ class Learner:
         self._num_params = self.spec.num_params
         self._result_keys: dict[str, tuple[int, str | None]] = {}
         self._fleet: tuple[float, int, dict[str, float | None]] | None = None
+        # --batch-order start: per worker, the updates of its last K results (K: its envs) and
+        # the oldest of them with when it was seen; a heap of those to find the fleet's oldest
+        self._finished: dict[str, deque[int]] = {}
+        self._bound: dict[str, tuple[int, float]] = {}
+        self._bound_heap: list[tuple[int, str]] = []
+        self._envs_of: dict[str, int] = {}
         self.theta_skipped = 0
         """Updates whose θ was not published: the next update followed in the same pass."""
 
@@ -290,6 +297,11 @@ class Learner:
             self._ingest_one_by_one(block, now)
             return
         taken = self._take_in(results, now)
+        if self.opts.batch_order == "start":
+            ends = np.cumsum(sizes).tolist()
+            for (worker, _, _), a, b in zip(block, [0, *ends[:-1]], ends, strict=True):
+                if worker is not None:
+                    self._track_finished(worker, results.update_n[a:b], now)
         if taken is None or taken.any():
             message_n = np.repeat(np.arange(len(block)), sizes)
             age_n = self.update - results.update_n
@@ -321,11 +333,53 @@ class Learner:
         if not isinstance(results, ResultColumns):
             results = ResultColumns.from_results(results)
         accepted = self.ingest_columns(results, now)
+        if self.opts.batch_order == "start" and worker is not None:
+            self._track_finished(worker, results.update_n, now)
         if worker is not None and accepted:
             age_n = self.update - results.update_n
             staleness = int(age_n[(age_n >= 0) & (age_n <= self.opts.max_staleness)].sum())
             self._count_worker(worker, accepted, staleness)
         return accepted
+
+    def _track_finished(self, worker: str, update_n: np.ndarray, now: float) -> None:
+        """--batch-order start: close every θ whose episodes are all back.
+
+        A worker finishes its episodes in the order it reports them, and starts each on the
+        newest θ it holds, so once a one-env worker reports an episode of θ_j, none of its
+        episodes of an older θ is still running; with K envs, the oldest update among its last
+        K results stands in for that (exact for K = 1). Every θ older than the oldest such
+        update over the workers seen in the last STATUS_FRESH_S is closed: its pending results
+        are released to the batcher, to be used together. A worker that stops reporting is
+        waited for that long, then no longer.
+        """
+        update_n = update_n[update_n <= self.update]
+        if update_n.size:
+            worker = worker.rsplit("/", 1)[-1]
+            k = max(1, self._envs_of.get(worker, 1))
+            last = self._finished.get(worker)
+            if last is None or last.maxlen != k:
+                last = self._finished[worker] = deque(last or (), maxlen=k)
+            last.extend(update_n[-k:].tolist())
+            # until it has reported K results, a worker's other envs may run any older θ
+            bound = min(last) if len(last) == k else 0
+            previous = self._bound.get(worker)
+            self._bound[worker] = (bound, now)
+            if previous is None or previous[0] != bound:
+                heapq.heappush(self._bound_heap, (bound, worker))
+        heap = self._bound_heap
+        while heap:
+            bound, w = heap[0]
+            current = self._bound.get(w)
+            if current is None or current[0] != bound:
+                heapq.heappop(heap)  # superseded by a newer bound of that worker
+            elif now - current[1] > STATUS_FRESH_S:
+                heapq.heappop(heap)  # gone quiet: its episodes in flight are not waited for
+                del self._bound[w]
+                self._finished.pop(w, None)
+            else:
+                break
+        if heap:
+            self.batcher.close_through(heap[0][0] - 1)
 
     def _count_worker(self, worker: str, accepted: int, staleness: int) -> None:
         if worker in self.results_by_worker or len(self.results_by_worker) < 10_000:
@@ -427,6 +481,7 @@ class Learner:
         if key not in self.worker_status and len(self.worker_status) >= MAX_TRACKED_WORKERS:
             for k in [k for k, (t, _) in self.worker_status.items() if now - t > STATUS_FRESH_S]:
                 del self.worker_status[k]
+                self._envs_of.pop(k.rsplit("/", 1)[-1], None)
                 self._fleet = None
             if len(self.worker_status) >= MAX_TRACKED_WORKERS:
                 self._reject("status_overflow", f"more than {MAX_TRACKED_WORKERS} workers", now)
@@ -439,6 +494,7 @@ class Learner:
             if change:
                 self._fleet = (at, envs + change, figures)
         self.worker_status[key] = (now, status)
+        self._envs_of[key.rsplit("/", 1)[-1]] = status.envs
         if self.opts.batch_auto:
             self.batcher.resize(
                 auto_batch_size(
