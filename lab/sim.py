@@ -58,6 +58,7 @@ from dfd.protocol.codec import ThetaMessage
 from dfd.protocol.noise import NoiseTable
 from dfd.protocol.policy import PolicySpec
 from dfd.protocol.records import Result
+from dfd.protocol.runconfig import ANTITHETIC_METHODS
 from dfd.protocol.status import WorkerStatus, encode_status
 from dfd.worker.engine import Engine, default_envs_per_proc
 
@@ -258,7 +259,7 @@ class VirtualCluster:
                 sigma=lo.sigma,
                 num_envs=k,
                 seed=int(np.random.SeedSequence(lo.seed, spawn_key=(8, w)).generate_state(1)[0]),
-                antithetic=lo.method == "es",
+                antithetic=lo.method in ANTITHETIC_METHODS,
             )
             self.workers.append(
                 _Worker(w, engine, base * math.exp(cost.speed_spread * z[w]), f"sim/worker-{w}")

@@ -17,6 +17,11 @@ max_pending × 32 bytes. Pending results are held as numpy columns (`ResultColum
 `add_columns` takes a whole message at the cost of a few array operations, and a move to a newer
 update scans the pending updates once (an array minimum) before dropping anything.
 
+For ars a batch is `batch_size / 2` complete antithetic pairs of θ_u (ARS's N directions, both
+halves of each): `ready` counts the pairs among the pending results and `take` hands out the first
+pairs to complete, both halves in arrival order, leaving halves still waiting for their partner
+pending. Those become DISCARDED when θ moves on, like any result of an older θ for fd/es.
+
 Default window, DEFAULT_MAX_STALENESS = 50. A result arrives about one episode after its θ was
 broadcast, and in one mean episode duration a cluster running E episodes at once completes about
 E/N updates, so an episode c times the mean length comes back stale by about c·E/N updates, plus
@@ -39,7 +44,7 @@ from enum import Enum
 
 import numpy as np
 
-from dfd.learner.estimators import METHODS
+from dfd.learner.estimators import METHODS, antithetic_pairs
 from dfd.protocol.records import Result, ResultColumns
 
 DEFAULT_MAX_STALENESS = 50
@@ -373,6 +378,13 @@ class _PendingColumns:
         self._head = self._tail = 0
 
 
+def _check_pairs(batch_size: int) -> None:
+    if batch_size < 2 or batch_size % 2:
+        raise ValueError(
+            f"ars batches are antithetic pairs: batch_size must be even and >= 2, got {batch_size}"
+        )
+
+
 def _exact_sum(x_n: np.ndarray) -> int:
     """Σ x as a Python int, without int64 overflow for any valid lengths."""
     if x_n.size == 0:
@@ -406,6 +418,8 @@ class Batcher:
             max_pending = DEFAULT_PENDING_FACTOR * batch_size
         if max_pending < batch_size:
             raise ValueError(f"max_pending ({max_pending}) must be >= batch_size ({batch_size})")
+        if method == "ars":
+            _check_pairs(batch_size)
         self.batch_size = batch_size
         self.max_staleness = max_staleness
         self.method = method
@@ -426,6 +440,8 @@ class Batcher:
         """
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if self.method == "ars":
+            _check_pairs(batch_size)
         self.batch_size = batch_size
         self.max_pending = max(self.max_pending, DEFAULT_PENDING_FACTOR * batch_size)
 
@@ -508,19 +524,41 @@ class Batcher:
         """
         if current_update is not None:
             self._advance(current_update)
+        if self.method == "ars":
+            return self._pairs()[0].size >= self.batch_size // 2
         return len(self._pending) >= self.batch_size
 
     def take(self, current_update: int) -> ResultColumns:
         """Exactly `batch_size` results in arrival order; the rest stay for the next update.
 
-        A sequence of `Result` (held as columns, which the estimators read directly).
+        A sequence of `Result` (held as columns, which the estimators read directly). For ars:
+        the first `batch_size / 2` antithetic pairs to complete, both halves, in arrival order.
         """
         self._advance(current_update)
+        if self.method == "ars":
+            return self._take_pairs()
         if len(self._pending) < self.batch_size:
             raise RuntimeError(
                 f"batch not ready: {len(self._pending)} of {self.batch_size} results pending"
             )
         batch = self._pending.pop(self.batch_size)
+        self.batches += 1
+        self.taken += len(batch)
+        return batch
+
+    def _pairs(self) -> tuple[np.ndarray, np.ndarray]:
+        return antithetic_pairs(self._pending.view().seed_n)
+
+    def _take_pairs(self) -> ResultColumns:
+        plus_k, minus_k = self._pairs()
+        want = self.batch_size // 2
+        if plus_k.size < want:
+            raise RuntimeError(f"batch not ready: {plus_k.size} of {want} antithetic pairs pending")
+        chosen = np.zeros(len(self._pending), dtype=bool)
+        chosen[plus_k[:want]] = True
+        chosen[minus_k[:want]] = True
+        batch = self._pending.view().select(chosen)
+        self._pending.keep(~chosen)
         self.batches += 1
         self.taken += len(batch)
         return batch

@@ -17,6 +17,7 @@ import typer
 from dfd.learner.options import (
     LearnerOptions,
     OptionError,
+    default_sigma,
     option_help,
     parse_batch_size,
     parse_count,
@@ -61,12 +62,13 @@ def serve(
     batch_size: Annotated[str, _opt("batch_size")] = str(_D.batch_size),
     batch_per_env: Annotated[float, _opt("batch_per_env")] = _D.batch_per_env,
     batch_min: Annotated[int, _opt("batch_min")] = _D.batch_min,
-    sigma: Annotated[float, _opt("sigma")] = _D.sigma,
+    sigma: Annotated[float | None, _opt("sigma")] = None,
     reference: Annotated[str, _opt("reference")] = _D.reference,
     reward_shift: Annotated[str, _opt("reward_shift")] = str(_D.reward_shift),
     lr: Annotated[float, _opt("lr")] = _D.lr,
     lr_scale: Annotated[str, _opt("lr_scale")] = _D.lr_scale,
     optimizer: Annotated[str, _opt("optimizer")] = _D.optimizer,
+    ars_top_b: Annotated[int, _opt("ars_top_b")] = _D.ars_top_b,
     max_staleness: Annotated[int, _opt("max_staleness")] = _D.max_staleness,
     policy: Annotated[str, _opt("policy")] = _D.policy,
     hidden: Annotated[str, _opt("hidden")] = ",".join(map(str, _D.hidden)),
@@ -135,12 +137,13 @@ def simulate(
     batch_size: Annotated[str, _opt("batch_size")] = str(_D.batch_size),
     batch_per_env: Annotated[float, _opt("batch_per_env")] = _D.batch_per_env,
     batch_min: Annotated[int, _opt("batch_min")] = _D.batch_min,
-    sigma: Annotated[float, _opt("sigma")] = _D.sigma,
+    sigma: Annotated[float | None, _opt("sigma")] = None,
     reference: Annotated[str, _opt("reference")] = _D.reference,
     reward_shift: Annotated[str, _opt("reward_shift")] = str(_D.reward_shift),
     lr: Annotated[float, _opt("lr")] = _D.lr,
     lr_scale: Annotated[str, _opt("lr_scale")] = _D.lr_scale,
     optimizer: Annotated[str, _opt("optimizer")] = _D.optimizer,
+    ars_top_b: Annotated[int, _opt("ars_top_b")] = _D.ars_top_b,
     max_staleness: Annotated[int, _opt("max_staleness")] = _D.max_staleness,
     policy: Annotated[str, _opt("policy")] = _D.policy,
     hidden: Annotated[str, _opt("hidden")] = ",".join(map(str, _D.hidden)),
@@ -242,6 +245,8 @@ def build_options(values: dict[str, Any]) -> LearnerOptions:
     for key, fn in conv.items():
         if key in v and v[key] is not None:
             v[key] = fn(v[key])
+    if v.get("sigma") is None:  # the method's own default: ARS's ν for ars
+        v["sigma"] = default_sigma(str(v.get("method", _D.method)))
     for key in ("run_dir", "zenoh_config"):
         if v.get(key) in ("", None):
             v[key] = None

@@ -35,6 +35,22 @@ docs/performance.md) and agrees with them to ~1e-6 of the estimate's largest com
 the case ν = 0, w_i = F_i/σ²). Every estimate thus has the form g = (1/N) Σ_i w_i λ_i, and the
 per-result w_i, ‖λ_i‖² and ⟨λ_i, ν_i⟩ are returned for diagnostics (the paper's Section 4
 bias: E⟨λ_i, ν_i⟩ = −‖ν_i‖²).
+
+ARS is Mania, Guy & Recht (2018), Algorithm 2 (V2-t): each direction δ_k = ε_k is evaluated as
+an antithetic pair, r+_k = R(θ_u + σε_k) and r−_k = R(θ_u − σε_k); the b directions with the
+largest max(r+_k, r−_k) are kept and
+
+    θ_{u+1} = θ_u + α / (b σ_R) Σ_{k ∈ top b} (r+_k − r−_k) ε_k
+
+with σ_R the (population) standard deviation of the 2b rewards kept. `estimate` returns the
+ascent direction g = 1/(b σ_R) Σ (r+_k − r−_k) ε_k, and plain SGD (--optimizer auto) supplies
+α = --lr. Pairs are matched by their noise offset among the results of θ_u (the first + and the
+first − of each offset, in batch order); results of an older θ and halves whose partner is not in
+the batch are dropped and counted. Ties in max(r+, r−) keep the direction that completed first,
+so exactly b directions enter every step (ARS's reference code keeps every direction at or above
+a percentile, which can be more than b on ties). If the 2b rewards are all equal (σ_R = 0) the
+step is zero. No division by σ: ARS's step is in units of ε, and σ only sets where the rewards
+are measured.
 """
 
 from __future__ import annotations
@@ -51,7 +67,7 @@ from dfd.protocol.records import Result, ResultColumns, split_seed
 if TYPE_CHECKING:
     from dfd.learner.batcher import ThetaWindow
 
-METHODS = ("dfd", "fd", "es")
+METHODS = ("dfd", "fd", "es", "ars")
 REFERENCES = ("paper", "cohort", "adaptive")
 """What R̃_i is compared with: "paper" — R̃_ref, the estimate of R(θ_u) (below); "cohort" — the
 mean standardized reward of the batch's results evaluated on the same θ_{u_i}; "adaptive" —
@@ -121,7 +137,13 @@ class Estimate:
     lambda_dot_nu_n: np.ndarray
     """⟨λ_i, ν_i⟩ with ν_i = θ_u − θ_{u_i} (0 for perturbations of θ_u)."""
     reference: str = "paper"
-    """The reference this batch used (adaptive resolved to paper or cohort; "ranks" for es)."""
+    """The reference this batch used (adaptive resolved to paper or cohort; "ranks" for es,
+    "top-b" for ars)."""
+    directions: int = 0
+    """ars: the complete antithetic pairs of θ_u in the batch (the best `top_b` enter the step)."""
+    unpaired: int = 0
+    """ars: results of θ_u whose antithetic partner was not in the batch (dropped; included in
+    `discarded`)."""
 
     @property
     def grad_norm(self) -> float:
@@ -161,6 +183,7 @@ def estimate(
     sigma: float,
     reference: str = "paper",
     reward_shift: float = 0.0,
+    top_b: int | None = None,
 ) -> Estimate:
     """Estimate ∇R(θ_u) from a batch of results with the given method (one of METHODS).
 
@@ -172,6 +195,8 @@ def estimate(
     `reward_shift` is subtracted from each result's reward once per env step of its episode
     (R − shift × length) before anything else sees the rewards, as ARS does to take a per-step
     alive bonus out of the objective the gradient follows; 0 leaves the rewards as they came.
+
+    `top_b` is ARS's b, the directions kept per step (ars only, where it is required, >= 1).
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
@@ -187,6 +212,10 @@ def estimate(
         raise ValueError(f"sigma must be finite and > 0, got {sigma}")
     if update < 0:
         raise ValueError(f"update must be >= 0, got {update}")
+    if method == "ars" and (
+        isinstance(top_b, bool) or not isinstance(top_b, (int, np.integer)) or top_b < 1
+    ):
+        raise ValueError(f"ars needs top_b, an int >= 1; got {top_b!r}")
     if len(results) == 0:
         raise ValueError("cannot estimate a gradient from an empty batch")
 
@@ -224,6 +253,11 @@ def estimate(
         raise ValueError(f"reward_shift must be finite, got {reward_shift}")
     if reward_shift != 0.0:
         reward_n = reward_n - reward_shift * length_n
+    if method == "ars":
+        assert top_b is not None
+        return _estimate_ars(
+            reward_n, length_n, update_n, offset_n, sign_n, update, d, noise, sigma, int(top_b)
+        )
 
     keep = np.ones(n_in, dtype=bool) if method == "dfd" else update_n == update
     n = int(keep.sum())
@@ -362,6 +396,131 @@ def estimate(
         lambda_sq_n=lambda_sq_n,
         lambda_dot_nu_n=lambda_dot_nu_n,
         reference="ranks" if method == "es" else reference,
+    )
+
+
+def antithetic_pairs(seed_n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The antithetic pairs among signed noise seeds: (plus_k, minus_k), indices into `seed_n`
+    of the +ε and −ε halves of each complete pair, in the order the pairs completed (the later
+    half's position). Per offset the first + and the first − pair up; repeats and halves without
+    a partner are in no pair."""
+    seed_n = np.asarray(seed_n, dtype=np.int64)
+    plus_n = seed_n >= 0
+    offset_n = np.where(plus_n, seed_n, np.invert(seed_n))  # ~s = −s − 1, no overflow
+    plus_idx, minus_idx = np.flatnonzero(plus_n), np.flatnonzero(~plus_n)
+    plus_off, plus_first = np.unique(offset_n[plus_idx], return_index=True)
+    minus_off, minus_first = np.unique(offset_n[minus_idx], return_index=True)
+    _, in_plus, in_minus = np.intersect1d(
+        plus_off, minus_off, assume_unique=True, return_indices=True
+    )
+    plus_k = plus_idx[plus_first[in_plus]]
+    minus_k = minus_idx[minus_first[in_minus]]
+    order = np.argsort(np.maximum(plus_k, minus_k), kind="stable")
+    return plus_k[order], minus_k[order]
+
+
+def ars_select(reward_plus_n: np.ndarray, reward_minus_n: np.ndarray, top_b: int) -> np.ndarray:
+    """Indices (ascending) of the `top_b` directions with the largest max(r+, r−); ties keep the
+    earlier direction. All of them when there are at most `top_b`."""
+    best_n = np.maximum(np.asarray(reward_plus_n, np.float64), np.asarray(reward_minus_n))
+    if top_b < 1:
+        raise ValueError(f"top_b must be >= 1, got {top_b}")
+    order = np.argsort(-best_n, kind="stable")  # stable: equal values stay in index order
+    return np.sort(order[:top_b])
+
+
+def ars_gradient(
+    reward_plus_b: np.ndarray, reward_minus_b: np.ndarray, eps_bd: np.ndarray
+) -> tuple[np.ndarray, float]:
+    """(g, σ_R) of ARS's step over the kept directions: g = 1/(b σ_R) Σ_k (r+_k − r−_k) ε_k with
+    σ_R the population std of the 2b rewards; g = 0 when σ_R = 0 (all 2b rewards equal)."""
+    reward_plus_b = np.asarray(reward_plus_b, np.float64)
+    reward_minus_b = np.asarray(reward_minus_b, np.float64)
+    eps_bd = np.asarray(eps_bd)
+    b = reward_plus_b.shape[0]
+    if reward_minus_b.shape != (b,) or eps_bd.ndim != 2 or eps_bd.shape[0] != b:
+        raise ValueError(
+            f"ars_gradient needs b rewards of each sign and (b, d) ε; got "
+            f"{reward_plus_b.shape}, {reward_minus_b.shape} and {eps_bd.shape}"
+        )
+    grad = np.zeros(eps_bd.shape[1])
+    if b == 0:
+        return grad, 0.0
+    sigma_r = float(np.concatenate([reward_plus_b, reward_minus_b]).std())
+    if not np.isfinite(sigma_r):
+        raise ValueError("reward standard deviation overflows; rewards are too large")
+    if sigma_r > 0:
+        coef_b = (reward_plus_b - reward_minus_b) / (b * sigma_r)
+        grad = coef_b @ eps_bd.astype(np.float64)
+    return grad, sigma_r
+
+
+def _estimate_ars(
+    reward_n: np.ndarray,
+    length_n: np.ndarray,
+    update_n: np.ndarray,
+    offset_n: np.ndarray,
+    sign_n: np.ndarray,
+    update: int,
+    d: int,
+    noise: NoiseSource,
+    sigma: float,
+    top_b: int,
+) -> Estimate:
+    """`estimate` for ars, on the checked and shifted columns of a batch."""
+    n_in = reward_n.shape[0]
+    current_idx = np.flatnonzero(update_n == update)
+    seed_c = np.where(
+        sign_n[current_idx] > 0, offset_n[current_idx], np.invert(offset_n[current_idx])
+    )
+    plus_k, minus_k = antithetic_pairs(seed_c)
+    directions = plus_k.size
+    unpaired = current_idx.size - 2 * directions
+    top_k = ars_select(reward_n[current_idx[plus_k]], reward_n[current_idx[minus_k]], top_b)
+    plus_i, minus_i = current_idx[plus_k[top_k]], current_idx[minus_k[top_k]]
+    eps_bd = np.empty((top_k.size, d), dtype=np.float32)
+    for j, o in enumerate(offset_n[plus_i].tolist()):
+        eps_bd[j] = noise.get(int(o), d)
+    grad, sigma_r = ars_gradient(reward_n[plus_i], reward_n[minus_i], eps_bd)
+
+    used_i = np.sort(np.concatenate([plus_i, minus_i]))
+    direction_of = np.empty(n_in, dtype=np.int64)
+    direction_of[plus_i] = np.arange(top_k.size)
+    direction_of[minus_i] = np.arange(top_k.size)
+    n = used_i.size
+    reward_used = reward_n[used_i]
+    reward_mean = float(reward_used.mean()) if n else 0.0
+    # grad = (1/n) Σ_i w_i λ_i with λ_i = σ s_i ε_i and n = 2b: w_i = 2 (r_i − r̄) / (σ σ_R)
+    weights_n = np.zeros(n)
+    if sigma_r > 0:
+        weights_n = 2.0 * (reward_used - reward_mean) / (sigma * sigma_r)
+    eps_sq_b = np.einsum("ij,ij->i", eps_bd, eps_bd).astype(np.float64)
+    in_pairs = np.zeros(n_in, dtype=bool)
+    in_pairs[current_idx[plus_k]] = True
+    in_pairs[current_idx[minus_k]] = True
+    return Estimate(
+        method="ars",
+        update=update,
+        grad=grad,
+        used=n,
+        discarded=n_in - 2 * directions,
+        delayed=0,
+        delayed_fraction=0.0,
+        mean_staleness=0.0,
+        max_staleness=0,
+        r_ref=0.0,
+        r_ref_from_current=False,
+        reward_mean=reward_mean,
+        reward_std=sigma_r,
+        zero_variance=not sigma_r > 0,
+        timesteps_used=int(length_n[in_pairs].sum()),
+        timesteps_discarded=int(length_n[~in_pairs].sum()),
+        weights_n=weights_n,
+        lambda_sq_n=sigma * sigma * eps_sq_b[direction_of[used_i]],
+        lambda_dot_nu_n=np.zeros(n),
+        reference="top-b",
+        directions=directions,
+        unpaired=unpaired,
     )
 
 

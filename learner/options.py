@@ -22,8 +22,16 @@ from dfd.learner.batcher import DEFAULT_MAX_STALENESS
 from dfd.learner.estimators import REFERENCES
 from dfd.protocol.policy import INIT_SCHEMES
 
-METHODS = ("dfd", "fd", "es")
+METHODS = ("dfd", "fd", "es", "ars")
 OPTIMIZERS = ("adam", "sgd")
+SIGMA = 0.02
+"""σ of the DFD paper (Table 3), the default of dfd, fd and es."""
+ARS_SIGMA = 0.025
+"""ARS's ν on Hopper (Mania et al. 2018, Table 9, V2-t), the command line's σ for --method ars."""
+ARS_DIRECTIONS = 8
+"""ARS's N on Hopper: --batch-size auto is 2 × this (both halves of each pair) for ars."""
+ARS_TOP_B = 4
+"""ARS's b on Hopper."""
 LR_SCALES = ("none", "sqrt")
 POLICIES = ("gaussian-mlp", "mlp", "linear")
 _RUN_ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
@@ -38,35 +46,42 @@ class LearnerOptions:
     env: str = "Hopper-v5"
     """Gymnasium env id with Box observation and Box action spaces."""
     method: str = "dfd"
-    """Gradient estimator: dfd (reuses delayed results), fd (discards them) or es."""
+    """Gradient estimator: dfd (reuses delayed results), fd (discards them), es, or ars (ARS
+    V2-t: antithetic pairs, top-b directions, plain SGD, a linear policy by default)."""
     seed: int = 0
     """Seed of θ's initialisation and of the learner's random state."""
     total_timesteps: int = 50_000_000
     """Env steps of training results (used or discarded) after which the run ends; eval excluded."""
     batch_size: int | str = "auto"
-    """Results per update N (es: N evaluations, N/2 pairs), or auto: N follows the envs in flight"""
+    """Results per update N (es, ars: N evaluations, N/2 pairs), or auto: N follows the envs in
+    flight (ars: 16, ARS's 8 directions on Hopper)."""
     batch_per_env: float = 1.25
     """With --batch-size auto: N = max(--batch-min, this × the envs in flight workers report)."""
     batch_min: int = 40
     """With --batch-size auto: the smallest N (also N until workers have reported)."""
-    sigma: float = 0.02
-    """Perturbation scale σ: workers evaluate θ + σε."""
+    sigma: float = SIGMA
+    """Perturbation scale σ: workers evaluate θ + σε (default 0.02; 0.025, ARS's ν, with
+    --method ars)."""
     reference: str = "auto"
     """dfd's baseline for R̃_i: paper (R̃_ref), cohort (same-θ_{u_i} mean), adaptive or auto."""
     reward_shift: float | str = "auto"
     """Subtracted per env step from training rewards (R − shift × length; eval returns unchanged);
-    auto: the env's alive bonus (Hopper-v5 1, Humanoid-v5 5) with --batch-size auto, else 0."""
+    auto: the env's alive bonus (Hopper-v5 1, Humanoid-v5 5) with --batch-size auto or ars,
+    else 0."""
     lr: float = 0.01
     """Learning rate of the optimizer."""
     lr_scale: str = "none"
     """With --batch-size auto: none (--lr at every N) or sqrt (--lr × √(N / --batch-min))."""
-    optimizer: str = "adam"
-    """Update rule: adam (β 0.9/0.999, ε 1e-8, gradient ascent) or sgd."""
+    optimizer: str = "auto"
+    """Update rule: adam (β 0.9/0.999, ε 1e-8, gradient ascent), sgd, or auto: sgd (ARS's step
+    θ += lr × g) for ars, adam otherwise."""
+    ars_top_b: int = ARS_TOP_B
+    """ars: directions kept per update, the b with the largest max(r+, r−) (<= --batch-size / 2)."""
     max_staleness: int = DEFAULT_MAX_STALENESS
     """Oldest result used, in updates behind θ_u; older results are dropped and counted."""
     policy: str = "auto"
     """Policy: gaussian-mlp (the paper's), mlp (deterministic), linear (ARS-style) or auto: mlp
-    with --batch-size auto, gaussian-mlp with a number."""
+    with --batch-size auto, gaussian-mlp with a number, linear for ars."""
     hidden: tuple[int, ...] = (64, 64)
     """Hidden layer sizes, comma separated (e.g. 64,64); ignored by the linear policy."""
     init: str = "normc"
@@ -129,8 +144,22 @@ class LearnerOptions:
 
     @property
     def batch_auto(self) -> bool:
-        """Whether N follows the envs in flight (--batch-size auto)."""
+        """Whether --batch-size is auto."""
         return self.batch_size == "auto"
+
+    @property
+    def batch_follows_fleet(self) -> bool:
+        """Whether N follows the envs in flight: --batch-size auto, except for ars, whose N
+        directions are a hyper-parameter of the method."""
+        return self.batch_auto and self.method != "ars"
+
+    @property
+    def resolved_optimizer(self) -> str:
+        """The update rule: the one given, or for auto sgd (ARS's plain step) for ars and adam
+        (the paper's) otherwise."""
+        if self.optimizer != "auto":
+            return self.optimizer
+        return "sgd" if self.method == "ars" else "adam"
 
     @property
     def resolved_reference(self) -> str:
@@ -145,7 +174,7 @@ class LearnerOptions:
         alive bonus under --batch-size auto and 0 (the paper's rewards) with a number."""
         if self.reward_shift != "auto":
             return float(self.reward_shift)
-        return env_alive_bonus(self.env) if self.batch_auto else 0.0
+        return env_alive_bonus(self.env) if self.batch_auto or self.method == "ars" else 0.0
 
     @property
     def resolved_policy(self) -> str:
@@ -154,12 +183,17 @@ class LearnerOptions:
         paper's gaussian-mlp with a number."""
         if self.policy != "auto":
             return self.policy
+        if self.method == "ars":
+            return "linear"
         return "mlp" if self.batch_auto else "gaussian-mlp"
 
     @property
     def initial_batch_size(self) -> int:
-        """N of the first update: the number given, or --batch-min for auto."""
-        return self.batch_min if self.batch_auto else int(self.batch_size)
+        """N of the first update: the number given, or for auto --batch-min (ars: 2 × ARS's 8
+        directions)."""
+        if not self.batch_auto:
+            return int(self.batch_size)
+        return 2 * ARS_DIRECTIONS if self.method == "ars" else self.batch_min
 
     @property
     def local_connect_endpoint(self) -> str:
@@ -185,7 +219,8 @@ class LearnerOptions:
             f"--method must be one of {', '.join(METHODS)}, not {self.method!r}",
         )
         need(
-            self.optimizer in OPTIMIZERS, f"--optimizer must be adam or sgd, not {self.optimizer!r}"
+            self.optimizer in (*OPTIMIZERS, "auto"),
+            f"--optimizer must be adam, sgd or auto, not {self.optimizer!r}",
         )
         need(
             self.policy in (*POLICIES, "auto"),
@@ -231,6 +266,20 @@ class LearnerOptions:
             self.method != "es" or self.initial_batch_size % 2 == 0,
             f"--batch-size must be even for es (antithetic pairs), got {self.initial_batch_size}",
         )
+        if self.method == "ars":
+            directions = self.initial_batch_size // 2
+            need(
+                self.initial_batch_size % 2 == 0,
+                f"--batch-size must be even for ars (N directions, both halves of each), got "
+                f"{self.initial_batch_size}",
+            )
+            need(
+                isinstance(self.ars_top_b, int)
+                and not isinstance(self.ars_top_b, bool)
+                and 1 <= self.ars_top_b <= directions,
+                f"--ars-top-b must be between 1 and the directions per update "
+                f"(--batch-size / 2 = {directions}), got {self.ars_top_b}",
+            )
         need(
             0 < self.batch_per_env < float("inf"),
             f"--batch-per-env must be > 0, got {self.batch_per_env}",
@@ -364,6 +413,11 @@ def parse_count(text: str | int) -> int:
     if value != value or value in (float("inf"), float("-inf")) or value != int(value):
         raise OptionError(f"not a whole count: {text!r}")
     return int(value)
+
+
+def default_sigma(method: str) -> float:
+    """σ when none is given: ARS's ν for ars, the DFD paper's σ otherwise."""
+    return ARS_SIGMA if method == "ars" else SIGMA
 
 
 def parse_reward_shift(text: str | float) -> float | str:

@@ -142,7 +142,7 @@ class Learner:
 
     def __post_init__(self) -> None:
         o = self.opts
-        self.optimizer = make_optimizer(o.optimizer, self.spec.num_params, o.lr)
+        self.optimizer = make_optimizer(o.resolved_optimizer, self.spec.num_params, o.lr)
         # The optimizer's θ. Between keyframes `theta` (what workers evaluate, what results are
         # paired with) follows it by sign deltas, the remainder carried to the next delta.
         self.theta_target = self.theta
@@ -427,7 +427,7 @@ class Learner:
             if change:
                 self._fleet = (at, envs + change, figures)
         self.worker_status[key] = (now, status)
-        if self.opts.batch_auto:
+        if self.opts.batch_follows_fleet:
             self.batcher.resize(
                 auto_batch_size(
                     self.envs_in_flight(now),
@@ -511,6 +511,7 @@ class Learner:
             sigma=self.opts.sigma,
             reference=self.opts.resolved_reference,
             reward_shift=self.reward_shift,
+            top_b=self.opts.ars_top_b if self.opts.method == "ars" else None,
         )
         # Before θ_{u+1} enters the window, which evicts the θ of results max_staleness old.
         diagnostics = batch_diagnostics(batch, est, self.window, self.update, self.opts.sigma)
@@ -694,7 +695,7 @@ class Learner:
             update=self.update,
             timesteps=self.batcher.budget_timesteps,
             theta=self.theta,
-            optimizer_name=self.opts.optimizer,
+            optimizer_name=self.opts.resolved_optimizer,
             optimizer_state=self.optimizer.state_dict(),
             window_updates=np.array(updates, dtype=np.int64),
             window_thetas=np.stack([self.window.get(u) for u in updates]).astype(np.float32),
@@ -760,7 +761,7 @@ class Learner:
             for k, v in state.counters.items()
             if k.startswith("batcher_")
         }
-        if opts.batch_auto:  # N may have grown past the first N's pending bound before
+        if opts.batch_follows_fleet:  # N may have grown past the first N's pending bound before
             self.batcher.max_pending = max(self.batcher.max_pending, len(state.pending))
         self.batcher.restore(state.pending, batcher_counters, state.timesteps)
         for k, v in state.counters.items():

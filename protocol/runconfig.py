@@ -34,6 +34,7 @@ from dfd.protocol.noise import MAX_TABLE_SIZE
 from dfd.protocol.policy import KINDS, MAX_LAYER_WIDTH
 
 __all__ = [
+    "ANTITHETIC_METHODS",
     "MAX_RUN_CONFIG_BYTES",
     "METHODS",
     "RunConfig",
@@ -41,7 +42,9 @@ __all__ = [
     "encode_run_config",
 ]
 
-METHODS = ("dfd", "fd", "es")
+METHODS = ("dfd", "fd", "es", "ars")
+ANTITHETIC_METHODS = ("es", "ars")
+"""Methods whose workers evaluate antithetic pairs: θ_u + σε, then θ_u − σε with the same ε."""
 MAX_RUN_CONFIG_BYTES = 64 * 1024
 MAX_ENV_KWARGS = 64
 MAX_STR_LEN = 1024
@@ -125,7 +128,7 @@ class RunConfig:
     sigma: float
     """Perturbation scale σ, > 0."""
     method: str
-    """"dfd", "fd" or "es" (es: workers evaluate antithetic pairs θ_u ± σε)."""
+    """"dfd", "fd", "es" or "ars" (es and ars: workers evaluate antithetic pairs θ_u ± σε)."""
     noise_seed: int
     """Seed of the shared noise table."""
     noise_size: int
@@ -171,6 +174,11 @@ class RunConfig:
         set_(self, "obs_stat_every_s", every)
         set_(self, "max_staleness", require_int(self.max_staleness, "max_staleness", 0, INT64_MAX))
         set_(self, "batch_size", require_int(self.batch_size, "batch_size", 1, INT64_MAX))
+
+    @property
+    def antithetic(self) -> bool:
+        """Whether workers evaluate each ε as a pair, θ_u + σε and then θ_u − σε."""
+        return self.method in ANTITHETIC_METHODS
 
 
 FIELDS = tuple(f.name for f in fields(RunConfig))

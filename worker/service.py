@@ -120,7 +120,7 @@ def _build_engine(cfg: RunConfig, noise: NoiseTable, opts: WorkerOptions, seed: 
         sigma=cfg.sigma,
         num_envs=opts.envs_per_proc or default_envs_per_proc(cfg.env_id, cfg.env_kwargs),
         seed=seed,
-        antithetic=cfg.method == "es",
+        antithetic=cfg.antithetic,
     )
 
 

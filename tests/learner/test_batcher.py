@@ -19,6 +19,9 @@ from dfd.learner.batcher import (
 from dfd.learner.estimators import METHODS
 from dfd.protocol.records import Result, ResultColumns
 
+PER_RESULT_METHODS = tuple(m for m in METHODS if m != "ars")
+"""Methods whose batches are any N results; ars batches antithetic pairs (tests/learner/test_ars.py)."""
+
 
 def res(update: int, seed: int | None = 0, length: int = 10, reward: float = 1.0) -> Result:
     return Result(reward, seed, length, update)
@@ -200,7 +203,7 @@ def test_current_update_cannot_go_back() -> None:
     [
         {"batch_size": 0},
         {"batch_size": 4, "max_staleness": -1},
-        {"batch_size": 4, "method": "ars"},
+        {"batch_size": 4, "method": "ppo"},
         {"batch_size": 4, "max_pending": 3},
     ],
 )
@@ -248,7 +251,7 @@ def test_restore_rejects_inconsistent_checkpoints() -> None:
 
 @settings(max_examples=60, deadline=None)
 @given(
-    method=st.sampled_from(METHODS),
+    method=st.sampled_from(PER_RESULT_METHODS),
     batch_size=st.integers(1, 5),
     max_staleness=st.integers(0, 3),
     events=st.lists(
@@ -412,7 +415,7 @@ class ReferenceBatcher:
         return batch
 
 
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", PER_RESULT_METHODS)
 @settings(max_examples=60, deadline=None)
 @given(
     batch_size=st.integers(1, 5),

@@ -9,11 +9,14 @@ from hypothesis import strategies as st
 
 from dfd.learner import estimators
 from dfd.learner.batcher import ThetaWindow
-from dfd.learner.estimators import METHODS, centered_ranks, estimate
+from dfd.learner.estimators import centered_ranks, estimate
 from dfd.protocol.noise import NoiseTable
 from dfd.protocol.records import Result, ResultColumns
 
 SIGMA = 0.02
+METHODS = ("dfd", "fd", "es")
+"""The estimators of one result at a time; ars (antithetic pairs, top-b) has its own reference in
+tests/learner/test_ars.py."""
 
 
 def assert_matches(got: np.ndarray, want: np.ndarray) -> None:
@@ -385,7 +388,7 @@ def test_bad_inputs_raise(method: str, noise: NoiseTable) -> None:
             sigma=SIGMA,
         )
     with pytest.raises(ValueError, match="unknown method"):
-        run("ars", good, thetas, noise)
+        run("ppo", good, thetas, noise)
 
 
 def test_dfd_needs_the_theta_of_every_delayed_result(noise: NoiseTable) -> None:
