@@ -20,7 +20,7 @@ from dfd.learner.estimators import METHODS
 from dfd.protocol.records import Result, ResultColumns
 
 PER_RESULT_METHODS = tuple(m for m in METHODS if m != "ars")
-"""Methods whose batches are any N results; ars batches antithetic pairs (tests/learner/test_ars.py)."""
+"""Methods whose batches are any N results; ars batches antithetic pairs (test_ars.py)."""
 
 
 def res(update: int, seed: int | None = 0, length: int = 10, reward: float = 1.0) -> Result:
