@@ -199,6 +199,7 @@ def _log(tmp_path, name: str) -> str:
         (["--batch-size", "0"], "--batch-size"),
         (["--env", "CartPole-v1"], "Box"),
         (["--method", "ppo"], "--method"),
+        (["--method", "ars", "--ars-top-b", "9"], "--ars-top-b"),
         (["--total-timesteps", "lots"], "count"),
     ],
 )
