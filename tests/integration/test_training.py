@@ -35,6 +35,7 @@ CASES = [
     pytest.param("dfd", 300_000, 500.0, id="dfd"),
     pytest.param("fd", 120_000, 40.0, id="fd"),
     pytest.param("es", 120_000, 40.0, id="es"),
+    pytest.param("ars", 120_000, 40.0, id="ars"),
 ]
 
 
