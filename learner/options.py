@@ -27,7 +27,7 @@ OPTIMIZERS = ("adam", "sgd")
 SIGMA = 0.02
 """σ of the DFD paper (Table 3), the default of dfd, fd and es."""
 ARS_SIGMA = 0.025
-"""ARS's ν on Hopper (Mania et al. 2018, Table 9, V2-t), the command line's σ for --method ars."""
+"""ARS's ν on Hopper (Mania et al. 2018, V2-t), the command line's σ for --method ars."""
 ARS_DIRECTIONS = 8
 """ARS's N on Hopper: --batch-size auto is 2 × this (both halves of each pair) for ars."""
 ARS_TOP_B = 4
