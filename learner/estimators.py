@@ -112,7 +112,8 @@ class Estimate:
     used: int
     """Results that entered the estimate."""
     discarded: int
-    """Results of u_i ≠ u dropped by fd/es (their timesteps still count in the budget)."""
+    """Results of u_i ≠ u dropped by fd/es/ars, and ars halves without a partner (their timesteps
+    still count in the budget)."""
     delayed: int
     """Used results with u_i < u (dfd only)."""
     delayed_fraction: float
