@@ -20,6 +20,7 @@ from dfd.learner.options import (
     OptionError,
     PlayOptions,
     StatusOptions,
+    default_sigma,
     option_help,
     parse_batch_size,
     parse_count,
@@ -65,12 +66,13 @@ def serve(
     batch_per_env: Annotated[float, _opt("batch_per_env")] = _D.batch_per_env,
     batch_min: Annotated[int, _opt("batch_min")] = _D.batch_min,
     batch_order: Annotated[str, _opt("batch_order")] = _D.batch_order,
-    sigma: Annotated[float, _opt("sigma")] = _D.sigma,
+    sigma: Annotated[float | None, _opt("sigma")] = None,
     reference: Annotated[str, _opt("reference")] = _D.reference,
     reward_shift: Annotated[str, _opt("reward_shift")] = str(_D.reward_shift),
     lr: Annotated[float, _opt("lr")] = _D.lr,
     lr_scale: Annotated[str, _opt("lr_scale")] = _D.lr_scale,
     optimizer: Annotated[str, _opt("optimizer")] = _D.optimizer,
+    ars_top_b: Annotated[int, _opt("ars_top_b")] = _D.ars_top_b,
     max_staleness: Annotated[int, _opt("max_staleness")] = _D.max_staleness,
     policy: Annotated[str, _opt("policy")] = _D.policy,
     hidden: Annotated[str, _opt("hidden")] = ",".join(map(str, _D.hidden)),
@@ -141,12 +143,13 @@ def simulate(
     batch_per_env: Annotated[float, _opt("batch_per_env")] = _D.batch_per_env,
     batch_min: Annotated[int, _opt("batch_min")] = _D.batch_min,
     batch_order: Annotated[str, _opt("batch_order")] = _D.batch_order,
-    sigma: Annotated[float, _opt("sigma")] = _D.sigma,
+    sigma: Annotated[float | None, _opt("sigma")] = None,
     reference: Annotated[str, _opt("reference")] = _D.reference,
     reward_shift: Annotated[str, _opt("reward_shift")] = str(_D.reward_shift),
     lr: Annotated[float, _opt("lr")] = _D.lr,
     lr_scale: Annotated[str, _opt("lr_scale")] = _D.lr_scale,
     optimizer: Annotated[str, _opt("optimizer")] = _D.optimizer,
+    ars_top_b: Annotated[int, _opt("ars_top_b")] = _D.ars_top_b,
     max_staleness: Annotated[int, _opt("max_staleness")] = _D.max_staleness,
     policy: Annotated[str, _opt("policy")] = _D.policy,
     hidden: Annotated[str, _opt("hidden")] = ",".join(map(str, _D.hidden)),
@@ -496,6 +499,8 @@ def build_options(values: dict[str, Any]) -> LearnerOptions:
     for key, fn in conv.items():
         if key in v and v[key] is not None:
             v[key] = fn(v[key])
+    if v.get("sigma") is None:  # the method's own default: ARS's ν for ars
+        v["sigma"] = default_sigma(str(v.get("method", _D.method)))
     for key in ("run_dir", "zenoh_config", "tensorboard"):
         if v.get(key) in ("", None):
             v[key] = None

@@ -29,6 +29,7 @@ from dfd.protocol.errors import (
     require_int,
     unpack_strict,
 )
+from dfd.protocol.runconfig import METHODS
 
 MAX_STATUS_BYTES = 512
 _FIELDS = {"busy": float, "env_steps": int, "rss": int, "envs": int, "episodes": int}
@@ -91,7 +92,8 @@ def decode_status(data: bytes) -> WorkerStatus:
 
 MAX_LEARNER_STATUS_BYTES = 1024
 """An encoded learner status is ~250 bytes with a 256-character env id."""
-LEARNER_METHODS = ("dfd", "fd", "es")
+LEARNER_METHODS = METHODS
+"""The run config's methods: a status names the method its run trains with."""
 _MAX_ENV_ID = 256
 
 

@@ -91,7 +91,7 @@ def test_cell_state_follows_the_run_directory(tmp_path: Path) -> None:
     [
         (["--grid", "nosuch=1,2"], "option 'nosuch': no option of serve"),
         (["--set", "run-dir=x"], "option 'run-dir': set by the sweep"),
-        (["--method", "dfd,sgd"], "--method must be one of dfd, fd, es, not 'sgd'"),
+        (["--method", "dfd,sgd"], "--method must be one of dfd, fd, es, ars, not 'sgd'"),
         (["--grid", "sigma=0.1,-1"], "--sigma must be > 0"),
         (["--env", "NoSuchEnv-v9"], "--env 'NoSuchEnv-v9'"),
         (["--grid", "lr=0.1", "--set", "lr=0.2", "--set", "lr"], "expected NAME=VALUE"),
