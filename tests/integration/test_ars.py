@@ -34,7 +34,7 @@ def test_ars_run_updates_from_pairs_and_counts_stale_results(tmp_path):
     assert opts.initial_batch_size == 16 and opts.resolved_policy == "linear"
     learner = LearnerThread(opts).start()
     workers = [
-        WorkerThread(worker_options(port, envs_per_proc=2, seed=10 * i), i).start()
+        WorkerThread(worker_options(port, envs_per_worker=2, seed=10 * i), i).start()
         for i in range(2)
     ]
     try:
