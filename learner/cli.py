@@ -306,8 +306,10 @@ def play(
     width: Annotated[int, _play_opt("width")] = _P.width,
     height: Annotated[int, _play_opt("height")] = _P.height,
 ) -> None:
-    """Run a run's policy (its mean action, its observation statistics): one line per episode
-    with its return and length, then their mean; --video records them."""
+    """Run a run's policy (mean action, its observation statistics) and print each episode.
+
+    One line per episode with its return and length, then their mean; --video records them.
+    """
     try:
         opts = PlayOptions(
             source=source,
