@@ -16,11 +16,11 @@ from __future__ import annotations
 import logging
 import sys
 import time
-from collections import deque
 from collections.abc import Callable
 from typing import Any, TextIO
 
 from dfd.learner.figures import fmt_count, fmt_return, fmt_sig
+from dfd.learner.progress import RATE_WINDOW_S, UpdateRate
 
 log = logging.getLogger(__name__)
 
@@ -28,8 +28,6 @@ LOG_EVERY_S = 5.0
 """Seconds between two plain progress lines."""
 BAR_EVERY_S = 0.25
 """Seconds between two updates of the bar's figures (rich redraws it on its own thread)."""
-RATE_WINDOW_S = 10.0
-"""The env steps per second shown are over this many seconds of the latest updates."""
 
 MODES = ("auto", "bar", "log")
 
@@ -56,7 +54,7 @@ class Progress:
         self.timesteps = 0
         self.workers = 0
         self.last_eval: float | None = None
-        self._samples: deque[tuple[float, int]] = deque()
+        self._rate = UpdateRate(RATE_WINDOW_S)  # of timesteps: env steps per second
         self._last_shown = float("-inf")
         self._rich: Any = None
         self._task: Any = None
@@ -131,9 +129,7 @@ class Progress:
         self.workers = int(row.get("workers") or 0)
         if row.get("eval_return") is not None:
             self.last_eval = float(row["eval_return"])
-        self._samples.append((now, self.timesteps))
-        while len(self._samples) > 2 and now - self._samples[1][0] >= RATE_WINDOW_S:
-            self._samples.popleft()
+        self._rate.add(now, self.timesteps)
         if now - self._last_shown < (BAR_EVERY_S if self.bar else LOG_EVERY_S):
             return
         self._last_shown = now
@@ -146,10 +142,8 @@ class Progress:
 
     def rate(self) -> float | None:
         """Env steps per second over the latest rows (None until two rows are apart in time)."""
-        if len(self._samples) < 2:
-            return None
-        (t0, s0), (t1, s1) = self._samples[0], self._samples[-1]
-        return (s1 - s0) / (t1 - t0) if t1 > t0 else None
+        per_s, span = self._rate.rate()
+        return per_s if span > 0 else None
 
     def line(self) -> str:
         """The plain progress line (`--progress log`)."""

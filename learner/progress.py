@@ -1,8 +1,9 @@
-"""The learner's update rate over a sliding window, for its status reports.
+"""A counter's rate over a sliding window: the learner's updates per second for its status
+reports, and the env steps per second its progress display shows.
 
-Pure: (time, update) samples in, updates per second out. The learner samples once per status
-refresh; the rate is the updates made between the oldest sample still in the window and the
-newest, over the seconds between them, so it falls to 0 within a window when updates stop.
+Pure: (time, count) samples of a non-decreasing count in, count per second out. The rate is
+the count made between the oldest sample still in the window and the newest, over the seconds
+between them, so it falls to 0 within a window when the count stops.
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ from __future__ import annotations
 from collections import deque
 
 RATE_WINDOW_S = 10.0
-"""Seconds of updates the learner's `updates_per_s` covers."""
+"""Seconds the learner's `updates_per_s` and the display's env steps per second cover."""
 
 
 class UpdateRate:
