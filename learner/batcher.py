@@ -68,8 +68,11 @@ DEFAULT_EVAL_UPDATES = 64
 """Distinct updates whose evaluation returns are tracked at once."""
 DEFAULT_EVAL_EPISODES = 1024
 """Evaluation returns kept per update."""
-ORDERS = ("arrival", "start")
-"""How batches are formed: in arrival order, or whole θ at a time once their episodes are back."""
+ORDERS = ("arrival", "start", "newest")
+"""How batches are formed: in arrival order; whole θ at a time once their episodes are back; or
+in arrival order while the learner keeps up and the newest N once it has fallen behind."""
+BEHIND_BATCHES = 2
+"""order="newest": with this many batches or more pending, the learner is behind."""
 
 
 class ThetaWindow:
@@ -376,6 +379,13 @@ class _PendingColumns:
         self._head += k
         return out
 
+    def pop_newest(self, k: int) -> ResultColumns:
+        """The newest `k` (in arrival order) as a private copy, removed."""
+        n = len(self)
+        out = self.view().select(np.arange(n - k, n))
+        self._tail -= k
+        return out
+
     def drop(self, k: int) -> None:
         self._head += k
 
@@ -429,6 +439,8 @@ class Batcher:
             raise ValueError(f"unknown order {order!r}; expected one of {ORDERS}")
         if order == "start" and method != "dfd":
             raise ValueError("order='start' needs method dfd (fd and es use current results only)")
+        if order == "newest" and method == "ars":
+            raise ValueError("order='newest' does not apply to ars (its batches are pairs)")
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         if max_staleness < 0:
@@ -453,6 +465,8 @@ class Batcher:
         """Batches taken."""
         self.taken = 0
         """Results handed out in batches."""
+        self.newest_batches = 0
+        """order="newest": batches taken from the newest end because the learner was behind."""
         self.order = order
         self._closed = -1
         """order="start": every update <= this is closed (its pending results are released)."""
@@ -575,7 +589,8 @@ class Batcher:
         """Exactly `batch_size` results in arrival order; the rest stay for the next update.
 
         order="start": once a θ is closed, every released result (whole θ, however many);
-        before, the arrival-order batch.
+        before, the arrival-order batch. order="newest": with BEHIND_BATCHES batches or more
+        pending, the newest `batch_size` (in arrival order); older ones stay pending.
         A sequence of `Result` (held as columns, which the estimators read directly). For ars:
         the first `batch_size / 2` antithetic pairs to complete, both halves, in arrival order.
         """
@@ -591,6 +606,9 @@ class Batcher:
             mask = self._pending.updates() <= self._closed
             batch = self._pending.view().select(mask)
             self._pending.keep(~mask)
+        elif self.order == "newest" and len(self._pending) >= BEHIND_BATCHES * self.batch_size:
+            batch = self._pending.pop_newest(self.batch_size)
+            self.newest_batches += 1
         else:
             batch = self._pending.pop(self.batch_size)
         self.batches += 1
@@ -647,6 +665,7 @@ class Batcher:
             out[f"{v.value}_timesteps"] = self._timesteps[v]
         out["batches"] = self.batches
         out["taken"] = self.taken
+        out["newest_batches"] = self.newest_batches
         return out
 
     def load_counters(self, counters: Mapping[str, int]) -> None:
@@ -664,6 +683,7 @@ class Batcher:
             self._timesteps[v] = get(f"{v.value}_timesteps", 0)
         self.batches = get("batches", 0)
         self.taken = get("taken", 0)
+        self.newest_batches = get("newest_batches", 0)
 
     # -- checkpointing ----------------------------------------------------------------------
 

@@ -61,8 +61,9 @@ class LearnerOptions:
     batch_min: int = 40
     """With --batch-size auto: the smallest N (also N until workers have reported)."""
     batch_order: str = "arrival"
-    """dfd: arrival (results in the order they come) or start (each θ's results together, once
-    every worker has moved past it)."""
+    """arrival (results in the order they come); newest (arrival order while the learner keeps
+    up, the newest N once two batches or more are pending); or, dfd only, start (each θ's results
+    together, once every worker has moved past it)."""
     sigma: float = SIGMA
     """Perturbation scale σ: workers evaluate θ + σε (default 0.02; 0.025, ARS's ν, with
     --method ars)."""
@@ -301,8 +302,12 @@ class LearnerOptions:
             f"--batch-order must be one of {', '.join(ORDERS)}, not {self.batch_order!r}",
         )
         need(
-            self.batch_order == "arrival" or self.method == "dfd",
+            self.batch_order != "start" or self.method == "dfd",
             f"--batch-order start needs --method dfd, not {self.method}",
+        )
+        need(
+            self.batch_order != "newest" or self.method != "ars",
+            "--batch-order newest does not apply to --method ars (its batches are pairs)",
         )
         need(
             0 < self.batch_per_env < float("inf"),
