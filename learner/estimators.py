@@ -73,6 +73,11 @@ REFERENCES = ("paper", "cohort", "adaptive")
 mean standardized reward of the batch's results evaluated on the same θ_{u_i}; "adaptive" —
 cohort when more than COHORT_ABOVE_DELAYED of the used results are delayed and their episodes
 are not all of one length, else paper."""
+DIRECTIONS = ("lambda", "epsilon")
+"""dfd's direction for a delayed result: "lambda" — the paper's λ_i = σε_i + θ_{u_i} − θ_u (a
+finite difference about θ_u); "epsilon" — σε_i alone, the perturbation as evaluated about its own
+θ_{u_i} (a stale gradient, as asynchronous SGD uses one; the reference still decides what R̃_i is
+compared with)."""
 COHORT_ABOVE_DELAYED = 0.5
 """Results of older θ come back late because their episodes were long, so they score higher than
 the current results for a reason unrelated to their ε, and the paper's R̃_ref turns that into a
@@ -185,6 +190,7 @@ def estimate(
     reference: str = "paper",
     reward_shift: float = 0.0,
     top_b: int | None = None,
+    direction: str = "lambda",
 ) -> Estimate:
     """Estimate ∇R(θ_u) from a batch of results with the given method (one of METHODS).
 
@@ -198,11 +204,16 @@ def estimate(
     alive bonus out of the objective the gradient follows; 0 leaves the rewards as they came.
 
     `top_b` is ARS's b, the directions kept per step (ars only, where it is required, >= 1).
+
+    `direction` (dfd, one of DIRECTIONS) is what a delayed result points along: the paper's λ_i,
+    or its σε_i alone ("epsilon": ν = θ_u − θ_{u_i} is left out of the step and of ‖λ_i‖²).
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
     if reference not in REFERENCES:
         raise ValueError(f"unknown reference {reference!r}; expected one of {REFERENCES}")
+    if direction not in DIRECTIONS:
+        raise ValueError(f"unknown direction {direction!r}; expected one of {DIRECTIONS}")
     theta_u = np.asarray(theta_u)
     if theta_u.ndim != 1 or theta_u.dtype != np.float32:
         raise ValueError(
@@ -343,7 +354,8 @@ def estimate(
         table = data
     group_updates, group_of = np.unique(update_n, return_inverse=True)
     for k, u_k in enumerate(group_updates):
-        nu = None if u_k == update else theta_u64 - _window_theta(window, int(u_k), d)
+        delayed_nu = u_k != update and direction == "lambda"
+        nu = theta_u64 - _window_theta(window, int(u_k), d) if delayed_nu else None
         nu_sq = float(nu @ nu) if nu is not None else 0.0
         nu32 = nu.astype(np.float32) if nu is not None else None
         w_sum = 0.0

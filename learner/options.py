@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from dfd.learner.batcher import DEFAULT_MAX_STALENESS, ORDERS
-from dfd.learner.estimators import REFERENCES
+from dfd.learner.estimators import DIRECTIONS, REFERENCES
 from dfd.protocol.policy import INIT_SCHEMES
 
 METHODS = ("dfd", "fd", "es", "ars")
@@ -73,6 +73,9 @@ class LearnerOptions:
     """Subtracted per env step from training rewards (R − shift × length; eval returns unchanged);
     auto: the env's alive bonus (Hopper-v5 1, Humanoid-v5 5) with --batch-size auto or ars,
     else 0."""
+    delayed_direction: str = "lambda"
+    """dfd: what a delayed result's perturbation points along: lambda (the paper's σε_i + θ_{u_i}
+    − θ_u) or epsilon (σε_i alone, a stale gradient about its own θ_{u_i})."""
     lr: float = 0.01
     """Learning rate of the optimizer."""
     lr_scale: str = "none"
@@ -250,6 +253,11 @@ class LearnerOptions:
         need(
             self.init in INIT_SCHEMES,
             f"--init must be one of {', '.join(INIT_SCHEMES)}, not {self.init!r}",
+        )
+        need(
+            self.delayed_direction in DIRECTIONS,
+            f"--delayed-direction must be one of {', '.join(DIRECTIONS)}, "
+            f"not {self.delayed_direction!r}",
         )
         need(
             self.lr_scale in LR_SCALES,

@@ -581,3 +581,58 @@ def test_reward_shift_is_the_estimate_of_rewards_minus_shift_per_step(
     assert not np.allclose(shifted.grad, est(base, 0.0).grad)
     with pytest.raises(ValueError, match="reward_shift"):
         est(base, float("nan"))
+
+
+@pytest.mark.parametrize("reference_name", ["paper", "cohort"])
+def test_epsilon_direction_leaves_nu_out(reference_name: str, noise: NoiseTable) -> None:
+    """direction="epsilon": each result points along σ s ε_i / ‖σε_i‖², whatever θ it came from;
+    the reward centring (reference) is the same as with λ."""
+    rng = np.random.default_rng(5)
+    d = 37
+    thetas = theta_history(rng, d, 6, step=0.5)
+    results = perturbed_results(
+        rng, noise, thetas, [0, 0, 1, 2, 1, 0, 3, 2, 0, 1], lambda a: float(a.sum())
+    )
+    got = run("dfd", results, thetas, noise, reference=reference_name, direction="epsilon")
+    lam = run("dfd", results, thetas, noise, reference=reference_name)
+    rewards = np.array([r.reward for r in results])
+    z = (rewards - rewards.mean()) / rewards.std()
+    ups = np.array([r.update for r in results])
+    if reference_name == "cohort":
+        z = z - np.array([z[ups == v].mean() for v in ups])
+    else:
+        cur = ups == len(thetas) - 1
+        z = z - z[cur].mean()
+    want = np.zeros(d)
+    for r, c in zip(results, z, strict=True):
+        offset, sign = offset_sign(r.seed)
+        e = SIGMA * sign * noise.get(offset, d).astype(np.float64)
+        want += c * e / (e @ e)
+    assert_matches(got.grad, want / len(results))
+    assert got.r_ref == lam.r_ref and got.delayed == lam.delayed
+    assert cosine(got.grad, lam.grad) < 0.999  # ν mattered here, so the two differ
+
+
+def test_epsilon_and_lambda_agree_when_every_result_is_current(noise: NoiseTable) -> None:
+    rng = np.random.default_rng(6)
+    thetas = theta_history(rng, 29, 3, step=0.5)
+    results = perturbed_results(rng, noise, thetas, [0] * 8, lambda a: float(a[:5].sum()))
+    a = run("dfd", results, thetas, noise, direction="epsilon")
+    b = run("dfd", results, thetas, noise)
+    np.testing.assert_array_equal(a.grad, b.grad)
+
+
+def test_unknown_direction_is_an_error(noise: NoiseTable) -> None:
+    rng = np.random.default_rng(7)
+    thetas = theta_history(rng, 8, 2, step=0.1)
+    results = perturbed_results(rng, noise, thetas, [0, 1], lambda a: float(a[0]))
+    with pytest.raises(ValueError, match="direction"):
+        run("dfd", results, thetas, noise, direction="nu")
+
+
+def test_delayed_direction_option_is_checked() -> None:
+    from dfd.learner.options import LearnerOptions, OptionError
+
+    assert LearnerOptions(env="Hopper-v5", delayed_direction="epsilon").validate()
+    with pytest.raises(OptionError, match="--delayed-direction must be one of lambda, epsilon"):
+        LearnerOptions(env="Hopper-v5", delayed_direction="nu").validate()
