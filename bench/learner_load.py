@@ -202,7 +202,9 @@ def run_cpu(a: argparse.Namespace) -> None:
     """The learner's CPU time per record ingested and per update, in this process, no transport.
 
     Per round: N valid records (messages of `per_message`, for the current update) are encoded
-    outside the timed parts, then ingested as the loop does (`ingest_results`), then one update
+    outside the timed parts, then ingested as the loop does (`ingest_result_messages` on the
+    round's messages, one drain; `--per-message-ingest`: `ingest_results` one message at a
+    time, as revisions before block ingest did), then one update
     is made and θ encoded; the metrics row is approximated by `json.dumps` of step's fields.
     """
     from dfd.learner.options import LearnerOptions
@@ -223,6 +225,7 @@ def run_cpu(a: argparse.Namespace) -> None:
     rng = np.random.default_rng(0)
     n, m = cfg.batch_size, a.per_message
     clock = time.process_time
+    block = hasattr(learner, "ingest_result_messages") and not a.per_message_ingest
     t_ingest = t_step = t_encode = t_row = 0.0
     records = 0
     for i in range(a.rounds + a.rounds // 10):
@@ -232,8 +235,11 @@ def run_cpu(a: argparse.Namespace) -> None:
         rs = [Result(rw, sd, 1, learner.update) for rw, sd in zip(rewards, seeds, strict=True)]
         payloads = [encode_results(rs[j : j + m]) for j in range(0, n, m)]
         c0 = clock()
-        for p in payloads:
-            learner.ingest_results(key, p)
+        if block:  # as the loop does: everything drained before an update, as one block
+            learner.ingest_result_messages([(key, p) for p in payloads])
+        else:
+            for p in payloads:
+                learner.ingest_results(key, p)
         c1 = clock()
         fields = learner.step()
         c2 = clock()
@@ -273,7 +279,8 @@ def cpu_table(a: argparse.Namespace, variants: list[tuple[str, Path | None]]) ->
             out = subprocess.run(
                 ["taskset", "-c", str(a.learner_cpu), sys.executable, __file__, "_cpu",
                  "--config", name, "--rounds", str(rounds), "--per-message",
-                 str(a.per_message), "--noise-size", str(a.noise_size)],
+                 str(a.per_message), "--noise-size", str(a.noise_size),
+                 *(["--per-message-ingest"] if a.per_message_ingest else [])],
                 env=env, check=True, capture_output=True, text=True,
             ).stdout  # fmt: skip
             r = json.loads(out)
@@ -439,6 +446,7 @@ def main() -> None:
         p.add_argument("--config")
         for name in ("rounds", "per-message", "noise-size"):
             p.add_argument(f"--{name}", type=int)
+        p.add_argument("--per-message-ingest", action="store_true")
         run_cpu(p.parse_args(sys.argv[2:]))
         return
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -457,6 +465,11 @@ def main() -> None:
         "--cpu", action="store_true", help="only the CPU cost per record and per update"
     )
     p.add_argument("--cpu-rounds", type=int, default=1500, help="updates timed at N = 40")
+    p.add_argument(
+        "--per-message-ingest",
+        action="store_true",
+        help="--cpu: ingest one message at a time instead of one block per drain (the loop's way)",
+    )
     p.add_argument("--keep", action="store_true", help="keep the run dirs and logs")
     p.add_argument("--stop-timeout", type=float, default=30.0, help="for the learner's exit")
     p.add_argument("--py-spy", type=Path, help="profile the learner with py-spy into this dir")
