@@ -398,8 +398,7 @@ def analyse(cfg, rate, a, log, summary, counters, cpu_window) -> dict:
         lost_by = {
             k.removeprefix("batcher_"): v
             for k, v in counters.items()
-            if k in ("batcher_overflow_dropped", "batcher_stale_dropped", "batcher_discarded")
-            and v
+            if k in ("batcher_overflow_dropped", "batcher_stale_dropped", "batcher_discarded") and v
         }
         for k, v in summary["rejected_by_reason"].items():
             if v and k != "too_stale":  # too_stale repeats batcher_stale_dropped
@@ -461,9 +460,7 @@ def main() -> None:
     p.add_argument("--client-cpu", type=int, default=1)
     p.add_argument("--baseline", default="", help="git revision to measure side by side")
     p.add_argument("--json", type=Path, help="also write the rows here")
-    p.add_argument(
-        "--cpu", action="store_true", help="only the CPU cost per record and per update"
-    )
+    p.add_argument("--cpu", action="store_true", help="only the CPU cost per record and per update")
     p.add_argument("--cpu-rounds", type=int, default=1500, help="updates timed at N = 40")
     p.add_argument(
         "--per-message-ingest",

@@ -166,9 +166,7 @@ class ThetaMessage:
         return int(self.obs_mean.shape[0])
 
 
-def encode_theta(
-    msg: ThetaMessage, level: int = 1, strategy: int = zlib.Z_HUFFMAN_ONLY
-) -> bytes:
+def encode_theta(msg: ThetaMessage, level: int = 1, strategy: int = zlib.Z_HUFFMAN_ONLY) -> bytes:
     """The wire form of ``msg``; ``level`` is zlib's (0 = stored, 1 = fastest, 9 = smallest) and
     ``strategy`` its deflate strategy.
 
