@@ -189,7 +189,10 @@ def measure_update_s(
     obs_dim, act_dim, max_steps = _env_facts(opts.env)
     out = []
     for n in n_values:
-        o = dataclasses.replace(opts, batch_size=n, eval_episodes=0)  # a fixed N
+        # a fixed N, all current: the study's hold is bookkeeping, the cost is the estimate's
+        o = dataclasses.replace(
+            opts, batch_size=n, eval_episodes=0, study_delay=0, study_delayed_fraction=0.0
+        )
         learner = Learner.create(o, obs_dim, act_dim, max_steps)
         rng = np.random.default_rng(0)
         d = learner.spec.num_params

@@ -36,6 +36,9 @@ halves of each): `ready` counts the pairs among the pending results and `take` h
 pairs to complete, both halves in arrival order, leaving halves still waiting for their partner
 pending. Those become DISCARDED when θ moves on, like any result of an older θ for fd/es.
 
+The delayed-data study (`StudyBatcher`, the paper's Fig. 2) builds batches of a fixed
+composition instead: round(P·N) results of θ_{u−K} held back at the learner, the rest of θ_u.
+
 Default window, DEFAULT_MAX_STALENESS = 50. A result arrives about one episode after its θ was
 broadcast, and in one mean episode duration a cluster running E episodes at once completes about
 E/N updates, so an episode c times the mean length comes back stale by about c·E/N updates, plus
@@ -185,7 +188,7 @@ class Verdict(Enum):
     FUTURE_REJECTED = "future_rejected"
     """Claims an update the learner has not produced."""
     DISCARDED = "discarded"
-    """fd/es only: a perturbation of an earlier θ."""
+    """fd/es/ars, and dfd in the delayed-data study: a perturbation of an earlier θ."""
     OVERFLOW_DROPPED = "overflow_dropped"
     """The oldest pending result, dropped because the learner fell behind."""
 
@@ -468,6 +471,8 @@ class Batcher:
         self.newest_batches = 0
         """order="newest": batches taken from the newest end because the learner was behind."""
         self.order = order
+        self._current_only = method != "dfd"
+        """Whether a result of an older θ is DISCARDED (fd, es, ars; the study's batches)."""
         self._closed = -1
         """order="start": every update <= this is closed (its pending results are released)."""
 
@@ -494,7 +499,7 @@ class Batcher:
             verdict = Verdict.EVALUATION
         elif staleness > self.max_staleness:
             verdict = Verdict.STALE_DROPPED
-        elif staleness > 0 and self.method != "dfd":
+        elif staleness > 0 and self._current_only:
             verdict = Verdict.DISCARDED
         else:
             verdict = Verdict.ACCEPTED
@@ -515,7 +520,7 @@ class Batcher:
         self._advance(current_update)
         update_n = results.update_n
         n = len(results)
-        limit = self.max_staleness if self.method == "dfd" else 0
+        limit = 0 if self._current_only else self.max_staleness
         if (
             n
             and int(update_n.max()) <= current_update
@@ -530,7 +535,7 @@ class Batcher:
         code = np.full(n, _ACCEPTED, np.int8)
         staleness = current_update - update_n
         code[staleness > self.max_staleness] = _STALE
-        if self.method != "dfd":
+        if self._current_only:
             code[(staleness > 0) & (staleness <= self.max_staleness)] = _DISCARDED
         code[results.eval_n] = _EVALUATION
         code[staleness < 0] = _FUTURE
@@ -736,14 +741,14 @@ class Batcher:
         if not len(self._pending):
             return
         # Pending results are never of a future update, so only the oldest one decides
-        # whether any leaves: the window (dfd) or any delay at all (fd/es).
+        # whether any leaves: the window (dfd) or any delay at all (fd/es, the study).
         update_n = self._pending.updates()
-        limit = self.max_staleness if self.method == "dfd" else 0
+        limit = 0 if self._current_only else self.max_staleness
         if current_update - int(update_n.min()) <= limit:
             return
         staleness = current_update - update_n
         stale = staleness > self.max_staleness
-        leaving = stale if self.method == "dfd" else staleness > 0
+        leaving = staleness > 0 if self._current_only else stale
         lengths = self._pending.view().length_n
         n_stale = int(stale.sum())
         if n_stale:
@@ -760,3 +765,183 @@ class Batcher:
         self._timesteps[Verdict.ACCEPTED] -= timesteps
         self._counts[verdict] += n
         self._timesteps[verdict] += timesteps
+
+
+STUDY_SEED_TAG = 0xF2
+"""spawn_key of the study's random choice of held results:
+np.random.SeedSequence(seed, spawn_key=(STUDY_SEED_TAG,)), a stream of its own, apart from θ's
+initialisation (the run seed itself) and the simulator's (spawn keys 7 and 8)."""
+
+
+def study_rng(seed: int) -> np.random.Generator:
+    """The Generator that chooses the held results of a study run with this seed."""
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(STUDY_SEED_TAG,)))
+
+
+class StudyBatcher(Batcher):
+    """The paper's delayed-data study (Fig. 2): every batch after the warm-up is exactly
+    n_d = round(P·N) results evaluated on θ_{u−K} and N − n_d results of θ_u.
+
+    The delayed results are not naturally late ones: they were current when they arrived and
+    were *held back at the learner* for exactly K updates. The rule, at update u:
+
+    - a result of an older θ than θ_u (naturally delayed, on arrival or while it waits) is
+      DISCARDED and counted, as for fd, so that the composition is exact;
+    - u >= K: the first N current results in arrival order are taken; n_d of them, chosen at
+      random, are held for update u + K, and the batch is the other N − n_d plus the n_d held
+      since update u − K;
+    - warm-up, u < K (no θ_{u−K} yet): the first N + n_d current results are taken; n_d of them,
+      chosen at random, are held for u + K, and the other N make an all-current batch.
+
+    The choice is random (`rng`, a Generator of its own, `study_rng`), not the first arrivals:
+    right after an update those are the shortest episodes, and holding them would make the
+    delayed part of every batch its short episodes. Held results are ACCEPTED when they arrive
+    (their timesteps count in the budget then) and stay ACCEPTED: `pending_results` lists them
+    with the pending ones, so every result still has one verdict and ACCEPTED = `taken` +
+    pending + held. The estimator is dfd's, unchanged, with λ_i = σε_i + θ_{u−K} − θ_u, so
+    K <= max_staleness keeps θ_{u−K} in the window. P = 0 gives all-current batches (fd's
+    composition with dfd's estimator), P = 1 all-delayed ones.
+    """
+
+    def __init__(
+        self,
+        batch_size: int,
+        delay: int,
+        delayed_fraction: float,
+        max_staleness: int = DEFAULT_MAX_STALENESS,
+        *,
+        rng: np.random.Generator,
+        max_pending: int | None = None,
+    ) -> None:
+        if not (isinstance(delay, int) and 1 <= delay <= max_staleness):
+            raise ValueError(
+                f"delay must be between 1 and max_staleness ({max_staleness}), got {delay}"
+            )
+        if not 0.0 <= delayed_fraction <= 1.0:
+            raise ValueError(f"delayed_fraction must be in [0, 1], got {delayed_fraction}")
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        n_delayed = round(delayed_fraction * batch_size)
+        if max_pending is None:
+            max_pending = DEFAULT_PENDING_FACTOR * batch_size
+        if max_pending < batch_size + n_delayed:
+            raise ValueError(
+                f"max_pending ({max_pending}) must be >= batch_size + the delayed results "
+                f"({batch_size + n_delayed}): the warm-up waits for that many"
+            )
+        super().__init__(batch_size, max_staleness, "dfd", max_pending, "arrival")
+        self._current_only = True
+        self.delay = delay
+        """K: the held results are used exactly this many updates after their θ."""
+        self.delayed_fraction = float(delayed_fraction)
+        """P: the share of each batch after the warm-up that is delayed."""
+        self.n_delayed = n_delayed
+        """n_d = round(P·N) (Python's round: halves to even)."""
+        self.rng = rng
+        self._held: dict[int, ResultColumns] = {}
+        """θ's update → its n_d results held for update + K."""
+
+    def resize(self, batch_size: int) -> None:
+        if batch_size != self.batch_size:
+            raise ValueError("the study's batches have a fixed N (a numeric --batch-size)")
+
+    def held(self) -> dict[int, ResultColumns]:
+        """θ's update → the results of it held back, to be used at update + K."""
+        return dict(self._held)
+
+    def _wanted(self) -> int:
+        """Current results a batch at the current update takes from the pending ones."""
+        return self.batch_size + (self.n_delayed if self._current < self.delay else 0)
+
+    def ready(self, current_update: int | None = None) -> bool:
+        if current_update is not None:
+            self._advance(current_update)
+        return len(self._pending) >= self._wanted()
+
+    def released(self) -> int:
+        return len(self._pending)
+
+    def take(self, current_update: int) -> ResultColumns:
+        """The batch of `current_update` by the study's rule (class docstring): the held
+        results of θ_{u−K} first, then the current ones, each in arrival order."""
+        self._advance(current_update)
+        u = self._current
+        want = self._wanted()
+        if len(self._pending) < want:
+            raise RuntimeError(
+                f"batch not ready: {len(self._pending)} of {want} current results pending"
+            )
+        got = self._pending.pop(want)
+        hold = np.zeros(want, dtype=bool)
+        if self.n_delayed:
+            hold[self.rng.choice(want, size=self.n_delayed, replace=False)] = True
+            self._held[u] = got.select(hold)
+        batch = got.select(~hold)
+        if u >= self.delay and self.n_delayed:
+            released = self._held.pop(u - self.delay, None)
+            if released is None:
+                raise RuntimeError(f"no results held for update {u} (of θ_{u - self.delay})")
+            batch = _concat(released, batch)
+        self.batches += 1
+        self.taken += len(batch)
+        return batch
+
+    def pending_results(self) -> list[Result]:
+        """The held results (by their θ's update, oldest first), then the pending ones in
+        arrival order."""
+        return list(self.pending_columns())
+
+    def pending_columns(self) -> ResultColumns:
+        """`pending_results` as columns (a private copy). Once the batcher has moved to the
+        learner's update u, the pending results are all of θ_u and the held ones of older θ,
+        which is how `restore` tells them apart."""
+        parts = [self._held[j] for j in sorted(self._held)]
+        return _concat(*parts, self._pending.view())
+
+    def restore(
+        self,
+        pending: Iterable[Result],
+        counters: Mapping[str, int] | None = None,
+        timesteps: int | None = None,
+        *,
+        update: int | None = None,
+    ) -> None:
+        """`Batcher.restore` at the learner's `update` u: results of θ_u are pending, those of
+        an older θ_j go back into the hold for update j + K. The hold must be what the rule
+        leaves after update u − 1: exactly n_d results of each θ_j, u − K <= j < u."""
+        if update is None:
+            raise ValueError("a study batcher is restored at the checkpoint's update")
+        cols = (
+            pending
+            if isinstance(pending, ResultColumns)
+            else ResultColumns.from_results(list(pending))
+        )
+        if len(cols) and int(cols.update_n.max()) > update:
+            raise ValueError(f"a pending result of an update after the checkpoint's {update}")
+        older = cols.update_n < update
+        held = cols.select(older)
+        expected = range(max(0, update - self.delay), update) if self.n_delayed else range(0)
+        updates_k, counts_k = np.unique(held.update_n, return_counts=True)
+        found = dict(zip(updates_k.tolist(), counts_k.tolist(), strict=True))
+        want = dict.fromkeys(expected, self.n_delayed)
+        if found != want:
+            raise ValueError(
+                f"the checkpoint holds results of updates {found} (update: count); at update "
+                f"{update} the study (delay {self.delay}, {self.n_delayed} delayed of "
+                f"{self.batch_size}) holds {want}"
+            )
+        super().restore(cols.select(~older), counters, timesteps)
+        self._held = {j: held.select(held.update_n == j) for j in expected}
+        self._current = max(self._current, update)
+
+
+def _concat(*parts: ResultColumns) -> ResultColumns:
+    """Columns laid end to end (a private copy)."""
+    if not parts:
+        return ResultColumns.empty()
+    return ResultColumns(
+        *(
+            np.concatenate([getattr(p, name) for p in parts])
+            for name in ("reward_n", "seed_n", "eval_n", "length_n", "update_n")
+        )
+    )

@@ -75,6 +75,10 @@ def serve(
     optimizer: Annotated[str, _opt("optimizer")] = _D.optimizer,
     ars_top_b: Annotated[int, _opt("ars_top_b")] = _D.ars_top_b,
     max_staleness: Annotated[int, _opt("max_staleness")] = _D.max_staleness,
+    study_delay: Annotated[int, _opt("study_delay")] = _D.study_delay,
+    study_delayed_fraction: Annotated[
+        float, _opt("study_delayed_fraction")
+    ] = _D.study_delayed_fraction,
     policy: Annotated[str, _opt("policy")] = _D.policy,
     hidden: Annotated[str, _opt("hidden")] = ",".join(map(str, _D.hidden)),
     init: Annotated[str, _opt("init")] = _D.init,
@@ -153,6 +157,10 @@ def simulate(
     optimizer: Annotated[str, _opt("optimizer")] = _D.optimizer,
     ars_top_b: Annotated[int, _opt("ars_top_b")] = _D.ars_top_b,
     max_staleness: Annotated[int, _opt("max_staleness")] = _D.max_staleness,
+    study_delay: Annotated[int, _opt("study_delay")] = _D.study_delay,
+    study_delayed_fraction: Annotated[
+        float, _opt("study_delayed_fraction")
+    ] = _D.study_delayed_fraction,
     policy: Annotated[str, _opt("policy")] = _D.policy,
     hidden: Annotated[str, _opt("hidden")] = ",".join(map(str, _D.hidden)),
     init: Annotated[str, _opt("init")] = _D.init,

@@ -1,4 +1,5 @@
-"""The run's final evaluation: the mean evaluation return over the last timesteps of the run.
+"""The run's final evaluation: the mean evaluation return over the last timesteps of the run;
+and the delayed-data study's score, the mean over its last updates (`study_score`).
 
 The paper reports "the average evaluation over the final 1M timesteps" of its 50M-step runs.
 Here the span is the final 1M timesteps or the last 5% of the run's timesteps, whichever covers
@@ -20,6 +21,8 @@ SPAN_FRACTION = 0.05
 """Or this share of the run's timesteps, when that covers more."""
 MIN_EVALS = 3
 """Fewer evaluations than this in the span are reported as too few."""
+STUDY_SCORE_UPDATES = 50
+"""The paper's Fig. 2 score: "the average cumulative reward over the final 50 updates"."""
 
 
 @dataclass(frozen=True)
@@ -51,3 +54,20 @@ def final_eval(evals: Iterable[tuple[int, float]], timesteps: int) -> FinalEval:
     returns = [float(r) for ts, r in evals if lo <= ts <= hi]
     mean = math.fsum(returns) / len(returns) if returns else None
     return FinalEval(mean=mean, count=len(returns), from_timesteps=lo, to_timesteps=hi)
+
+
+def study_score(
+    evals: Iterable[tuple[int, float]], updates: int = STUDY_SCORE_UPDATES
+) -> tuple[float | None, int]:
+    """(mean, count) of the evaluations of the last `updates` evaluated θ, from evaluations
+    (update of the evaluated θ, mean return); with --eval-every 1 those are the run's final
+    `updates` updates (less any whose episodes were still running at the end). A θ evaluated
+    twice (a resumed run) counts once, its latest evaluation. Fewer evaluated θ: all of them;
+    none: (None, 0)."""
+    by_update: dict[int, float] = {}
+    for u, r in evals:
+        by_update[int(u)] = float(r)
+    last = sorted(by_update)[-updates:] if updates > 0 else []
+    if not last:
+        return None, 0
+    return math.fsum(by_update[u] for u in last) / len(last), len(last)

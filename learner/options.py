@@ -87,6 +87,12 @@ class LearnerOptions:
     """ars: directions kept per update, the b with the largest max(r+, r−) (<= --batch-size / 2)."""
     max_staleness: int = DEFAULT_MAX_STALENESS
     """Oldest result used, in updates behind θ_u; older results are dropped and counted."""
+    study_delay: int = 0
+    """Delayed-data study (the paper's Fig. 2; dfd, a numeric --batch-size): from update K on,
+    every batch holds round(P × N) results of θ_{u−K} held back at the learner for K updates,
+    the rest of θ_u; results of an older θ are discarded. 0: off."""
+    study_delayed_fraction: float = 0.0
+    """With --study-delay K: the share P of each batch delayed by exactly K updates, 0 to 1."""
     policy: str = "auto"
     """Policy: gaussian-mlp (the paper's), mlp (deterministic), linear (ARS-style) or auto: mlp
     with --batch-size auto, gaussian-mlp with a number, linear for ars."""
@@ -161,6 +167,11 @@ class LearnerOptions:
         if self.tensorboard is None:
             return None
         return Path(self.tensorboard) / self.resolved_run_id
+
+    @property
+    def study(self) -> bool:
+        """Whether this is a delayed-data study run (--study-delay K > 0)."""
+        return self.study_delay > 0
 
     @property
     def batch_auto(self) -> bool:
@@ -325,6 +336,7 @@ class LearnerOptions:
             self.total_timesteps >= 1, f"--total-timesteps must be >= 1, got {self.total_timesteps}"
         )
         need(self.max_staleness >= 0, f"--max-staleness must be >= 0, got {self.max_staleness}")
+        self._validate_study(need)
         need(self.eval_episodes >= 0, f"--eval-episodes must be >= 0, got {self.eval_episodes}")
         need(self.eval_every >= 1, f"--eval-every must be >= 1, got {self.eval_every}")
         need(self.local_workers >= 0, f"--local-workers must be >= 0, got {self.local_workers}")
@@ -357,6 +369,38 @@ class LearnerOptions:
         if self.tensorboard is not None:
             _check_tensorboard(Path(self.tensorboard))
         return self
+
+    def _validate_study(self, need) -> None:
+        k, p = self.study_delay, self.study_delayed_fraction
+        need(
+            isinstance(k, int) and not isinstance(k, bool) and k >= 0,
+            f"--study-delay must be a whole number of updates >= 0 (0: off), got {k!r}",
+        )
+        need(
+            isinstance(p, (int, float)) and not isinstance(p, bool) and 0.0 <= p <= 1.0,
+            f"--study-delayed-fraction must be between 0 and 1, got {p!r}",
+        )
+        if k == 0:
+            need(
+                p == 0,
+                f"--study-delayed-fraction {p} needs --study-delay K (how many updates the "
+                "delayed results are held back)",
+            )
+            return
+        need(self.method == "dfd", f"--study-delay needs --method dfd, not {self.method}")
+        need(
+            not self.batch_auto,
+            "--study-delay needs a numeric --batch-size (the study fixes N), not auto",
+        )
+        need(
+            k <= self.max_staleness,
+            f"--study-delay {k} must be at most --max-staleness ({self.max_staleness}): "
+            "θ of update u − K must still be in the window",
+        )
+        need(
+            self.batch_order == "arrival",
+            f"--study-delay needs --batch-order arrival, not {self.batch_order}",
+        )
 
     def check_env(self) -> tuple[int, int]:
         """Make the env once: it must exist and have Box spaces. Returns (obs_dim, act_dim)."""

@@ -52,20 +52,28 @@ from dfd.learner.batcher import (
     VERDICTS,
     Batcher,
     EvalTracker,
+    StudyBatcher,
     ThetaWindow,
     Verdict,
     auto_batch_size,
+    study_rng,
 )
 from dfd.learner.diagnostics import batch_diagnostics
 from dfd.learner.display import Progress
 from dfd.learner.estimators import estimate
 from dfd.learner.figures import fmt_count, fmt_return, fmt_sig
-from dfd.learner.final_eval import MIN_EVALS, FinalEval, final_eval
+from dfd.learner.final_eval import (
+    MIN_EVALS,
+    STUDY_SCORE_UPDATES,
+    FinalEval,
+    final_eval,
+    study_score,
+)
 from dfd.learner.metrics import MetricsLog
 from dfd.learner.optim import make_optimizer
 from dfd.learner.options import LearnerOptions
 from dfd.learner.progress import UpdateRate
-from dfd.learner.state import LearnerState, StateError, load_state, save_state
+from dfd.learner.state import LearnerState, StateError, load_state, restore_rng, save_state
 from dfd.protocol.codec import ThetaMessage, encode_theta
 from dfd.protocol.delta import DEFAULT_CHUNK, ThetaDelta, apply_delta, encode_delta, quantize_delta
 from dfd.protocol.errors import ProtocolError
@@ -165,7 +173,27 @@ class Learner:
         self.reward_shift = o.resolved_reward_shift
         self.window = ThetaWindow(o.max_staleness)
         self.window.push(self.update, self.theta)
-        self.batcher = Batcher(o.initial_batch_size, o.max_staleness, o.method, order=o.batch_order)
+        if o.study:
+            self.batcher: Batcher = StudyBatcher(
+                o.initial_batch_size,
+                o.study_delay,
+                o.study_delayed_fraction,
+                o.max_staleness,
+                rng=study_rng(o.seed),
+            )
+            if o.eval_every != 1 or o.eval_episodes == 0:
+                log.warning(
+                    "study run with --eval-every %d --eval-episodes %d: study_score averages "
+                    "the evaluations of the last %d evaluated updates; the paper's Fig. 2 "
+                    "evaluates every update (--eval-every 1 --eval-episodes 10)",
+                    o.eval_every,
+                    o.eval_episodes,
+                    STUDY_SCORE_UPDATES,
+                )
+        else:
+            self.batcher = Batcher(
+                o.initial_batch_size, o.max_staleness, o.method, order=o.batch_order
+            )
         self.evals = EvalTracker()
         self.obs_stat = RunningStat(self.spec.obs_dim)
         self.obs_snapshot = (
@@ -606,7 +634,7 @@ class Learner:
         while (oldest := next(iter(self.update_timesteps))) < cutoff:
             del self.update_timesteps[oldest]
         self.last_estimate = est
-        return {
+        fields = {
             "batch_size": len(batch),
             "lr": self.optimizer.lr,
             **diagnostics,
@@ -614,6 +642,9 @@ class Learner:
             if target is self.theta
             else float(np.sqrt(np.mean(np.square(target - self.theta, dtype=np.float64)))),
         }
+        if self.opts.study:
+            fields["delayed_count"] = est.delayed  # the study's n_d, 0 during the warm-up
+        return fields
 
     def publish_due(self, workers: int) -> bool:
         """Whether θ_u must go on the wire now. Not when the learner is behind, i.e. the next
@@ -706,6 +737,10 @@ class Learner:
     def final_eval_return(self) -> float | None:
         return self.final_eval().mean
 
+    def study_score(self) -> tuple[float | None, int]:
+        """(the paper's Fig. 2 score, evaluations it averages): learner/final_eval.py."""
+        return study_score((u, m) for (u, _ts, m) in self.eval_history)
+
     # ------------------------------------------------------------------ run directory rows
     def metrics_row(
         self,
@@ -754,7 +789,7 @@ class Learner:
         """summary.json's contents at the end of a run."""
         timesteps = self.batcher.budget_timesteps
         final = self.final_eval()
-        return {
+        out = {
             "env": self.opts.env,
             "method": self.opts.method,
             "seed": self.opts.seed,
@@ -782,10 +817,32 @@ class Learner:
             "stop_reason": stop_reason,
             "completed": self.budget_left <= 0,
         }
+        if self.opts.study:
+            score, count = self.study_score()
+            out.update(
+                study_delay=self.opts.study_delay,
+                study_delayed_fraction=self.opts.study_delayed_fraction,
+                study_score=score,
+                study_score_count=count,
+            )
+        return out
 
     # ------------------------------------------------------------------ persistence
     def to_state(self, wall_s: float) -> LearnerState:
+        if self.opts.study:
+            # The batcher moves to θ_u first: results of θ_{u−1} still pending leave (counted),
+            # so every saved result of an older θ is one the study holds back.
+            self.batcher.ready(self.update)
         updates = sorted(self.window.updates())
+        extra = {
+            "eval_history": self.eval_history[-2000:],
+            "update_timesteps": {str(k): v for k, v in self.update_timesteps.items()},
+            "obs_snapshot": [self.obs_snapshot[0].tolist(), self.obs_snapshot[1].tolist()],
+            "results_by_worker": dict(self.results_by_worker),
+            "staleness_by_worker": dict(self.staleness_by_worker),
+        }
+        if isinstance(self.batcher, StudyBatcher):
+            extra["study_rng_state"] = self.batcher.rng.bit_generator.state
         return LearnerState(
             run_id=self.run_config.run_id,
             incarnation=self.incarnation,
@@ -802,15 +859,7 @@ class Learner:
             rng_state=json.dumps(self.rng.bit_generator.state),
             counters=self._counters(),
             pending=self.batcher.pending_columns(),
-            config=json.dumps(
-                {
-                    "eval_history": self.eval_history[-2000:],
-                    "update_timesteps": {str(k): v for k, v in self.update_timesteps.items()},
-                    "obs_snapshot": [self.obs_snapshot[0].tolist(), self.obs_snapshot[1].tolist()],
-                    "results_by_worker": dict(self.results_by_worker),
-                    "staleness_by_worker": dict(self.staleness_by_worker),
-                }
-            ),
+            config=json.dumps(extra),
             wall_s=wall_s,
             theta_target=None if self.theta_target is self.theta else self.theta_target,
         )
@@ -860,11 +909,18 @@ class Learner:
         }
         if opts.batch_follows_fleet:  # N may have grown past the first N's pending bound before
             self.batcher.max_pending = max(self.batcher.max_pending, len(state.pending))
-        self.batcher.restore(state.pending, batcher_counters, state.timesteps)
+        extra = json.loads(state.config) if state.config else {}
+        if isinstance(self.batcher, StudyBatcher):
+            self.batcher.restore(
+                state.pending, batcher_counters, state.timesteps, update=state.update
+            )
+            if "study_rng_state" in extra:
+                self.batcher.rng = restore_rng(extra["study_rng_state"])
+        else:
+            self.batcher.restore(state.pending, batcher_counters, state.timesteps)
         for k, v in state.counters.items():
             if k.startswith("rejected_"):
                 self.rejected[k[len("rejected_") :]] = int(v)
-        extra = json.loads(state.config) if state.config else {}
         self.eval_history = [tuple(x) for x in extra.get("eval_history", [])]
         self.results_by_worker = Counter(extra.get("results_by_worker", {}))
         self.staleness_by_worker = Counter(extra.get("staleness_by_worker", {}))
