@@ -13,6 +13,11 @@ over their final 1M timesteps (paper, "Experiments"). A second row shows the raw
 seed thin, the mean over seeds bold. Each run's curve is its evaluations linearly interpolated
 onto a common grid of timesteps (up to the shortest run of the env; of all envs for the
 aggregate).
+
+Fig. 2 (`plot` too, when the runs include delayed-data study runs, --study-delay K > 0): per
+env, box plots of each run's study score (summary.json `study_score`: the mean evaluation
+return over its last 50 evaluated updates, the paper's measure) over seeds, one box per delayed
+fraction P, grouped by the delay K, as the paper's Fig. 2.
 """
 
 from __future__ import annotations
@@ -275,9 +280,92 @@ def plot(
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8)
     fig.tight_layout()
+    paths = _save(fig, out_stem)
+    study = study_data(runs)
+    if study:
+        paths += plot_fig2(study, Path(f"{out_stem}-fig2"))
+    return paths
+
+
+def _save(fig, out_stem: Path | str) -> list[Path]:
+    import matplotlib.pyplot as plt
+
     paths = [Path(f"{out_stem}.png"), Path(f"{out_stem}.svg")]
     paths[0].parent.mkdir(parents=True, exist_ok=True)
     for p in paths:
         fig.savefig(p, dpi=120 if p.suffix == ".png" else None)
     plt.close(fig)
     return paths
+
+
+# ---------------------------------------------------------------------- Fig. 2
+
+
+def study_data(runs: Sequence[Run]) -> dict[str, dict[tuple[int, float], list[float]]]:
+    """env → (K, P) → the study scores of its seeds, for the delayed-data study runs among
+    `runs` (others, and study runs without a score, are left out); {} when there are none."""
+    out: dict[str, dict[tuple[int, float], list[float]]] = defaultdict(lambda: defaultdict(list))
+    for r in sorted(runs, key=lambda r: (r.env, r.seed or 0, str(r.path))):
+        cell = r.study
+        score = None if cell is None else r.study_score()
+        if score is not None:
+            out[r.env][cell].append(score)
+    return {env: dict(out[env]) for env in sorted(out)}
+
+
+def plot_fig2(data: dict[str, dict[tuple[int, float], list[float]]], out_stem: Path) -> list[Path]:
+    """Fig. 2 into OUT_STEM.png and OUT_STEM.svg: per env, a box of study scores over seeds
+    for each (K, P), one box per P grouped by K; each box's label says P and its seeds."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.transforms import blended_transform_factory
+
+    envs = list(data)
+    widest = max(len({k for k, _ in data[e]}) * (len({p for _, p in data[e]}) + 1) for e in envs)
+    fig, axes = plt.subplots(
+        1, len(envs), figsize=(max(5.0, 0.45 * widest + 1.5) * len(envs), 4.8), squeeze=False
+    )
+    for ax, env in zip(axes[0], envs, strict=True):
+        cells = data[env]
+        ks = sorted({k for k, _ in cells})
+        ps = sorted({p for _, p in cells})
+        cmap = matplotlib.colormaps["viridis"]
+        color = {p: cmap(i / max(1, len(ps) - 1)) for i, p in enumerate(ps)}
+        positions: list[float] = []
+        values: list[list[float]] = []
+        labels: list[str] = []
+        faces = []
+        groups = []
+        x = 0
+        for k in ks:
+            first = x
+            for p in ps:
+                if (k, p) in cells:
+                    positions.append(x)
+                    values.append(cells[(k, p)])
+                    labels.append(f"{100 * p:g}%\n({len(cells[(k, p)])})")
+                    faces.append(color[p])
+                x += 1
+            groups.append(((first + x - 1) / 2, k))
+            x += 1
+            if k != ks[-1]:
+                ax.axvline(x - 1, color="0.8", lw=0.8)
+        boxes = ax.boxplot(values, positions=positions, widths=0.7, patch_artist=True)
+        for patch, face in zip(boxes["boxes"], faces, strict=True):
+            patch.set_facecolor(face)
+            patch.set_alpha(0.6)
+        for pos, vals in zip(positions, values, strict=True):
+            ax.plot([pos] * len(vals), vals, ".", color="k", ms=3, alpha=0.6)
+        ax.set_xticks(positions)
+        ax.set_xticklabels(labels, fontsize=7)
+        at = blended_transform_factory(ax.transData, ax.transAxes)
+        for center, k in groups:
+            ax.text(center, 1.01, f"delay K = {k}", transform=at, ha="center", va="bottom")
+        ax.set_title(f"{env}: delayed-data study", fontsize=9, pad=18)
+        ax.set_xlabel("delayed fraction P of each batch (seeds)")
+        ax.set_ylabel("mean eval return, last 50 updates")
+        ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    return _save(fig, out_stem)

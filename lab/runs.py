@@ -93,6 +93,26 @@ class Run:
         """Whether the run ended as configured (summary.json with a normal stop reason)."""
         return self.summary is not None and self.summary.get("stop_reason") in NORMAL_STOPS
 
+    @property
+    def study(self) -> tuple[int, float] | None:
+        """(K, P) of a delayed-data study run (--study-delay K > 0), else None; from
+        config.toml, or summary.json for a run directory without it."""
+        k = self.config.get("study-delay", (self.summary or {}).get("study_delay", 0))
+        p = self.config.get(
+            "study-delayed-fraction", (self.summary or {}).get("study_delayed_fraction", 0.0)
+        )
+        if not isinstance(k, int) or isinstance(k, bool) or k <= 0:
+            return None
+        return k, float(p)
+
+    def study_score(self, updates: int = 50) -> float | None:
+        """The Fig. 2 score: summary.json's study_score, or for a run without it (not finished)
+        the mean of its last `updates` evaluations in metrics.jsonl."""
+        score = (self.summary or {}).get("study_score")
+        if isinstance(score, (int, float)) and not isinstance(score, bool):
+            return float(score)
+        return float(self.eval_r[-updates:].mean()) if self.eval_r.size else None
+
     def mean_eval_first(self, steps: float) -> float | None:
         """Mean evaluation return of the θs of the first `steps` timesteps (θ_0 included)."""
         keep = self.eval_t < steps

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dfd.lab.report import iqm_over_time, normalization, tables
+from dfd.lab.report import iqm_over_time, normalization, study_data, tables
 from dfd.lab.runs import current_rows, find_runs, load_run
 from dfd.learner.options import LearnerOptions
 
@@ -240,6 +240,8 @@ def test_plot_writes_png_and_svg(tmp_path: Path) -> None:
     # two envs plus the aggregate panel, each with its title
     for title in ("Hopper-v5 (", "Walker2d-v5 (", "aggregate over 2 envs"):
         assert title in text
+    # not a delayed-data study: no Fig. 2
+    assert not list((tmp_path / "fig").glob("fig1-fig2*"))
 
 
 def test_plot_without_the_extra_names_it(tmp_path: Path) -> None:
@@ -266,3 +268,63 @@ def test_table_of_a_path_without_runs_is_a_one_line_error(tmp_path: Path) -> Non
         assert out.returncode == 2
         lines = out.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("dfd-learner: error: "), out.stderr
+
+
+# ---------------------------------------------------------------------- Fig. 2
+
+STUDY = [(k, p) for k in (1, 4) for p in (0.0, 0.5, 1.0)]
+
+
+def _study(w: Path, seeds=(124, 125, 126)) -> dict[tuple[int, float], list[float]]:
+    """Delayed-data study runs (--study-delay K --study-delayed-fraction P) with summary.json's
+    study_score; returns the scores written, by (K, P)."""
+    scores: dict[tuple[int, float], list[float]] = {}
+    for i, (k, p) in enumerate(STUDY):
+        for seed in seeds:
+            ev = {u: 100.0 * u + i + seed for u in range(31)}
+            run = write_run(
+                w / f"study-delay={k}" / f"study-delayed-fraction={p}" / f"s{seed}",
+                env="Walker2d-v5", method="dfd", seed=seed, evals=ev, updates=30,
+                batch_size=40, eval_every=1, study_delay=k, study_delayed_fraction=p,
+            )  # fmt: skip
+            summary = json.loads((run / "summary.json").read_text())
+            score = 2000.0 - 500.0 * p * k + seed
+            summary.update(study_delay=k, study_delayed_fraction=p, study_score=score)
+            (run / "summary.json").write_text(json.dumps(summary))
+            scores.setdefault((k, p), []).append(score)
+    return scores
+
+
+def test_study_data_groups_scores_by_delay_and_fraction(tmp_path: Path) -> None:
+    scores = _study(tmp_path / "study")
+    write_run(tmp_path / "plain", env="Walker2d-v5", method="dfd", seed=1,
+              evals={0: 1.0, 29: 2.0}, updates=30)  # fmt: skip
+    # an unfinished study run: its score is the mean of its last 50 evaluations (here 31)
+    write_run(tmp_path / "running", env="Walker2d-v5", method="dfd", seed=200,
+              evals={u: float(u) for u in range(31)}, updates=30, finished=False,
+              batch_size=40, study_delay=4, study_delayed_fraction=0.5)  # fmt: skip
+    data = study_data(find_runs([tmp_path]))
+    assert list(data) == ["Walker2d-v5"]
+    want = {cell: list(v) for cell, v in scores.items()}
+    want[(4, 0.5)] = [*want[(4, 0.5)], statistics.fmean(range(31))]
+    assert data["Walker2d-v5"] == want
+    assert study_data(find_runs([tmp_path / "plain"])) == {}
+
+
+@pytest.mark.slow
+def test_plot_of_study_runs_also_writes_fig2(tmp_path: Path) -> None:
+    _study(tmp_path / "runs")
+    stem = tmp_path / "fig" / "study"
+    out = _cli("plot", str(tmp_path / "runs"), "--out", str(stem), "--points", "20",
+               "--reps", "100")  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    for suffix in (".png", ".svg", "-fig2.png", "-fig2.svg"):
+        assert f"wrote {stem}{suffix}" in out.stdout, out.stdout
+    png = Path(f"{stem}-fig2.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+    svg = Path(f"{stem}-fig2.svg").read_text()
+    assert "<svg" in svg[:2000] and svg.rstrip().endswith("</svg>")
+    # a group per K, a box per P labelled with its seeds
+    for text in ("delay K = 1", "delay K = 4", "Walker2d-v5: delayed-data study", "50%"):
+        assert text in svg, text
+    assert svg.count("(3)") >= len(STUDY)
