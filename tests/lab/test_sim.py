@@ -241,3 +241,63 @@ def test_auto_batch_size_follows_the_simulated_envs_in_flight(tmp_path: Path) ->
     # workers report their envs with their first results, as the service does: every batch,
     # the first included, is sized for 3 workers × 4 envs × 1.0 (not --batch-min's 4)
     assert len(sizes) > 5 and set(sizes) == {12}
+
+
+def test_simulate_runs_the_delayed_data_study(tmp_path: Path) -> None:
+    """`simulate --study-delay 2 --study-delayed-fraction 0.5`: after the warm-up every batch
+    is half θ_{u−2}, and summary.json has the Fig. 2 score."""
+    cost = tmp_path / "cost.json"
+    cost.write_text(json.dumps(_cost().to_dict()))
+    run = tmp_path / "study"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "dfd.learner",
+            "simulate",
+            "--env",
+            ENV,
+            "--workers",
+            "2",
+            "--envs-per-worker",
+            "4",
+            "--total-timesteps",
+            "4000",
+            "--batch-size",
+            "8",
+            "--hidden",
+            "4",
+            "--noise-size",
+            "65536",
+            "--study-delay",
+            "2",
+            "--study-delayed-fraction",
+            "0.5",
+            "--eval-every",
+            "1",
+            "--eval-episodes",
+            "2",
+            "--cost",
+            str(cost),
+            "--run-dir",
+            str(run),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["study_delay"] == 2 and summary["study_delayed_fraction"] == 0.5
+    # the learner's evaluation history (update, timesteps, mean), as its checkpoint keeps it
+    history = json.loads(load_state(run / "checkpoint.npz").config)["eval_history"]
+    last = [m for _u, _t, m in sorted(history)][-50:]
+    assert len(last) > 10 and summary["study_score_count"] == len(last)
+    assert summary["study_score"] == pytest.approx(sum(last) / len(last))
+    rows = [r for r in _rows(run) if "timesteps" in r]
+    assert len(rows) > 10
+    for r in rows:  # row u is the update made at u − 1: the warm-up's are rows 1 and 2
+        want = (0, 0.0, 0.0) if r["update"] <= 2 else (4, 0.5, 1.0)
+        assert (r["delayed_count"], r["delayed_fraction"], r["mean_staleness"]) == want, r
+    assert summary["discarded"] > 0  # 8 episodes in flight for N = 8: many come back late
+    assert "study-delay = 2" in (run / "config.toml").read_text()
