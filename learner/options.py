@@ -15,6 +15,7 @@ import inspect
 import os
 import re
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -370,7 +371,8 @@ class LearnerOptions:
             _check_tensorboard(Path(self.tensorboard))
         return self
 
-    def _validate_study(self, need) -> None:
+    def _validate_study(self, need: Callable[[bool, str], None]) -> None:
+        """--study-delay and --study-delayed-fraction (the delayed-data study's needs)."""
         k, p = self.study_delay, self.study_delayed_fraction
         need(
             isinstance(k, int) and not isinstance(k, bool) and k >= 0,
