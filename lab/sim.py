@@ -277,7 +277,7 @@ class VirtualCluster:
         self._lt = 0.0  # the learner's clock
         self._free_at = 0.0
         self._eval_turn = 0
-        self._pending_eval: tuple[int, float] | None = None
+        self._evals: list[tuple[int, float]] = []  # completed since the last update row
         self._rows: list[dict] = []
         self.eval_env_steps = 0
 
@@ -324,8 +324,7 @@ class VirtualCluster:
                 _, _, kind, payload = heapq.heappop(arrivals)
                 self._lt = max(self._lt, ta)
                 self._ingest(ta, kind, payload)
-                for u, mean, _n in lr.completed_evals():
-                    self._pending_eval = (u, mean)
+                self._evals += [(u, mean) for u, mean, _n in lr.completed_evals()]
                 continue
             return
 
@@ -337,8 +336,9 @@ class VirtualCluster:
         self._lt = s
         self._free_at = done
         self._publish(done)
-        row = lr.metrics_row(fields, done, self._pending_eval, len(self.workers), s)
-        self._pending_eval = None
+        evals, self._evals = self._evals, []
+        row = lr.metrics_row(fields, done, evals[-1] if evals else None, len(self.workers), s)
+        self._rows += lr.eval_rows(evals[:-1])
         self._rows.append(row)
 
     # -------------------------------------------------------------- worker side
@@ -417,17 +417,16 @@ class VirtualCluster:
                 self._advance_learner(t)
                 while written < len(self._rows):
                     metrics.write(self._rows[written])
-                    progress.show(self._rows[written])
+                    if "timesteps" in self._rows[written]:
+                        progress.show(self._rows[written])
                     written += 1
                 if lr.budget_left <= 0:
                     break
                 heapq.heapreplace(heap, (self._step_worker(self.workers[w], t), w))
             self._advance_learner(self._free_at)
             progress.close()
-            for u, mean, _n in lr.completed_evals():
-                self._rows.append(
-                    {"update": lr.update, "eval_update": u, "eval_return": mean, "final": True}
-                )
+            self._evals += [(u, mean) for u, mean, _n in lr.completed_evals()]
+            self._rows += lr.eval_rows(self._evals, final=True)
             for row in self._rows[written:]:
                 metrics.write(row)
         wall = self._free_at

@@ -742,6 +742,16 @@ class Learner:
         return study_score((u, m) for (u, _ts, m) in self.eval_history)
 
     # ------------------------------------------------------------------ run directory rows
+    def eval_rows(self, evals: Sequence[tuple[int, float]], final: bool = False) -> list[dict]:
+        """metrics.jsonl lines of their own for evaluations no update row carries: those that
+        completed in the same pass as a newer one (an update row carries one), or at the end
+        (`final`). Readers place an evaluation by its `eval_update`, not by the row."""
+        extra = {"final": True} if final else {}
+        return [
+            {"update": self.update, "eval_update": u, "eval_return": mean, **extra}
+            for u, mean in evals
+        ]
+
     def metrics_row(
         self,
         fields: dict,
@@ -1110,7 +1120,7 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
     metrics_path = run_dir / METRICS
     last_ckpt_update, last_ckpt_t = learner.update, time.monotonic()
     last_theta_t = time.monotonic()
-    pending_eval: tuple[int, float] | None = None
+    evals: list[tuple[int, float]] = []  # completed since the last update row, oldest first
     rate = UpdateRate()
     last_status_t = -math.inf
 
@@ -1141,8 +1151,7 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
                 refresh_status(now)
                 last_status_t = now
             _drain_into(learner, transport, transport.inbox.drain(timeout=0.05), now, kinds)
-            for u, mean, _n in learner.completed_evals():
-                pending_eval = (u, mean)
+            evals += [(u, mean) for u, mean, _n in learner.completed_evals()]
             while learner.ready() and learner.budget_left > 0:
                 fields = learner.step()
                 workers = transport.worker_count
@@ -1152,8 +1161,12 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
                 else:
                     learner.theta_skipped += 1
                 wall = learner.wall_s_before + time.monotonic() - t0
-                row = learner.metrics_row(fields, wall, pending_eval, workers, time.monotonic())
-                pending_eval = None
+                row = learner.metrics_row(
+                    fields, wall, evals[-1] if evals else None, workers, time.monotonic()
+                )
+                for extra in learner.eval_rows(evals[:-1]):
+                    metrics.write(extra)
+                evals = []
                 metrics.write(row)
                 progress.show(row)
                 if (
@@ -1174,10 +1187,9 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
             _drain_into(learner, transport, transport.inbox.drain(), time.monotonic(), kinds)
         wall = learner.wall_s_before + time.monotonic() - t0
         progress.close()  # what follows prints below the bar's last state
-        for u, mean, _n in learner.completed_evals():
-            metrics.write(
-                {"update": learner.update, "eval_update": u, "eval_return": mean, "final": True}
-            )
+        evals += [(u, mean) for u, mean, _n in learner.completed_evals()]
+        for row in learner.eval_rows(evals, final=True):
+            metrics.write(row)
     save_state(run_dir / CHECKPOINT, learner.to_state(wall))
     summary = learner.summary(wall, stop.reason)
     write_summary(run_dir, summary)

@@ -301,3 +301,10 @@ def test_simulate_runs_the_delayed_data_study(tmp_path: Path) -> None:
         assert (r["delayed_count"], r["delayed_fraction"], r["mean_staleness"]) == want, r
     assert summary["discarded"] > 0  # 8 episodes in flight for N = 8: many come back late
     assert "study-delay = 2" in (run / "config.toml").read_text()
+    # every evaluation the learner completed is in metrics.jsonl, also those that completed
+    # between the same two updates as a newer one (rows of their own)
+    logged = {
+        (r["eval_update"], r["eval_return"]) for r in _rows(run) if r.get("eval_return") is not None
+    }
+    assert logged == {(u, m) for u, _t, m in history}
+    assert any("timesteps" not in r and not r.get("final") for r in _rows(run))
