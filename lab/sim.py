@@ -295,6 +295,7 @@ class VirtualCluster:
             chosen = frozenset((self._eval_turn + j) % W for j in range(n))
             self._eval_turn = (self._eval_turn + n) % W
             msg = dataclasses.replace(msg, eval_quota=per)
+            lr.evals.expect(msg.update, n * per)  # every episode asked for, not the first back
         arrive = t + self.cost.latency_s
         self._pubs.append((arrive, msg, plain, chosen))
         self._pub_times.append(arrive)

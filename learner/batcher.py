@@ -219,9 +219,17 @@ class EvalTracker:
     """Evaluation returns (episodes on θ_u itself, seed None) collected per update.
 
     The service asks for θ_u to be evaluated, and reports the mean return once enough episodes
-    arrived (`pop_complete`). Memory is bounded: at most `max_updates` updates are tracked (the
-    oldest is dropped first) and at most `max_episodes` returns are kept per update; every
-    return not kept is counted in `dropped`. Once an update has been popped, later evaluations
+    arrived (`pop_complete`): every episode it asked for (`expect`), not just the first ones to
+    come back. Each worker process that gets θ_u's quota runs that many episodes, so W processes
+    run W × quota ≥ --eval-episodes; the first to come back are the shortest, and on a task that
+    ends episodes early (Hopper's falls) a mean of the first --eval-episodes of them is biased
+    low — at W = 64 one-episode quotas it would be the 10 shortest of 64. An episode that never
+    comes (its process left, or dropped a quota it had no slot for) delays the report until the
+    update is max_age old, when it is made from what came.
+
+    Memory is bounded: at most `max_updates` updates are tracked (the oldest is dropped first)
+    and at most `max_episodes` returns are kept per update; every return not kept is counted in
+    `dropped`. Once an update has been popped, later evaluations
     of it are counted in `late` and ignored, so each update is reported once.
     """
 
@@ -233,6 +241,7 @@ class EvalTracker:
         self.max_updates = max_updates
         self.max_episodes = max_episodes
         self._returns: dict[int, list[float]] = {}
+        self._expected: dict[int, int] = {}
         self._closed: deque[int] = deque(maxlen=max_updates)
         self.dropped = 0
         self.late = 0
@@ -261,6 +270,20 @@ class EvalTracker:
         returns.append(float(result.reward))
         return len(returns)
 
+    def expect(self, update: int, episodes: int) -> None:
+        """θ_update's evaluation is complete once this many episodes are back (the largest of
+        the values given; at most max_episodes)."""
+        if update in self._closed or episodes < 1:
+            return
+        self._expected[update] = min(
+            self.max_episodes, max(episodes, self._expected.get(update, 0))
+        )
+        if len(self._expected) > self.max_updates:
+            del self._expected[min(self._expected)]
+
+    def expected(self, update: int) -> int | None:
+        return self._expected.get(update)
+
     def episodes(self, update: int) -> int:
         return len(self._returns.get(update, ()))
 
@@ -273,16 +296,19 @@ class EvalTracker:
     def pop_complete(
         self, episodes: int, current_update: int, max_age: int = DEFAULT_MAX_STALENESS
     ) -> list[tuple[int, list[float]]]:
-        """(update, returns) for every update with at least `episodes` returns, and for every
-        update older than current_update − max_age whatever it has (its missing episodes are
-        not coming); oldest first, removed from the tracker."""
+        """(update, returns) for every update with all its expected episodes back (`expect`;
+        `episodes` where nothing was said), and for every update older than current_update −
+        max_age whatever it has (its missing episodes are not coming); oldest first, removed
+        from the tracker."""
         done = [
             u
             for u in sorted(self._returns)
-            if len(self._returns[u]) >= episodes or current_update - u > max_age
+            if len(self._returns[u]) >= self._expected.get(u, episodes)
+            or current_update - u > max_age
         ]
         out = []
         for u in done:
+            self._expected.pop(u, None)
             out.append((u, self._returns.pop(u)))
             self._closed.append(u)
         return out

@@ -674,7 +674,12 @@ class Learner:
         return -(-o.eval_episodes // max(1, workers))
 
     def theta_message(self, workers: int) -> ThetaMessage:
+        """θ_u as broadcast to `workers` worker processes; with an evaluation quota, each of
+        them runs that many episodes, all of which the evaluation then waits for."""
         mean, std = self.obs_snapshot
+        quota = self.eval_quota(workers)
+        if quota:
+            self.evals.expect(self.update, quota * max(1, workers))
         return ThetaMessage(
             incarnation=self.incarnation,
             update=self.update,
@@ -682,7 +687,7 @@ class Learner:
             obs_mean=mean,
             obs_std=std,
             obs_clip=self.opts.obs_clip,
-            eval_quota=self.eval_quota(workers),
+            eval_quota=quota,
         )
 
     def theta_wire(self, workers: int) -> tuple[bytes, ThetaMessage | bytes]:

@@ -322,6 +322,27 @@ def test_eval_tracker_reports_complete_updates_once() -> None:
     assert t.updates() == [5]
 
 
+def test_eval_tracker_waits_for_every_episode_asked_for() -> None:
+    t = EvalTracker(max_episodes=16)
+    t.expect(2, 12)  # 4 worker processes with a quota of 3 for --eval-episodes 10
+    t.expect(2, 8)  # a smaller figure later (fewer workers) does not lower it
+    assert t.expected(2) == 12
+    for i in range(10):  # the first back are the short episodes
+        t.add(res(2, seed=None, reward=float(i)))
+    assert t.pop_complete(10, current_update=3) == []
+    t.add(res(2, seed=None, reward=100.0))
+    t.add(res(2, seed=None, reward=200.0))
+    assert t.pop_complete(10, current_update=3) == [(2, [*map(float, range(10)), 100.0, 200.0])]
+    assert t.expected(2) is None
+    t.expect(2, 12)  # a closed update is not reopened
+    assert t.expected(2) is None
+    t.expect(5, 40)  # capped at what is kept per update
+    assert t.expected(5) == 16
+    # an evaluation that never completes is still reported once it is older than max_age
+    t.add(res(5, seed=None, reward=1.0))
+    assert t.pop_complete(10, current_update=5 + 21, max_age=20) == [(5, [1.0])]
+
+
 def test_eval_tracker_is_bounded() -> None:
     t = EvalTracker(max_updates=2, max_episodes=2)
     for _ in range(3):
