@@ -13,9 +13,11 @@ given, and is the same for every cell, so cells differ only in what they vary.
 
 The table (also written to OUT/table.md) gives per policy and W, as median (min–max) over seeds:
 timesteps and virtual seconds until the first evaluation at or above each threshold ("-" when a
-seed never got there within the budget: the median counts it as infinite), the speed-up of the
-median virtual time against the policy's smallest W, the final evaluation (summary.json), and the
-run means of delayed fraction and staleness. With --plot FILE.png (needs matplotlib) it draws
+seed never got there within the budget: the median counts it as infinite; an evaluation counts
+at the timesteps and time of the update that made the θ it evaluated, as `dfd-learner table`
+and `plot` place it, not of the later row it was reported on), the speed-up of the
+median virtual time against the policy's smallest W (or `--baseline POLICY`'s), the final
+evaluation (summary.json), and the run means of delayed fraction and staleness. With --plot FILE.png (needs matplotlib) it draws
 virtual time and steps to the first threshold against W.
 """
 
@@ -82,13 +84,19 @@ def figures(d: Path, thresholds: list[float]) -> dict | None:
         summary = json.loads((d / "summary.json").read_text())
     except FileNotFoundError:
         return None
-    rows = [json.loads(x) for x in (d / "metrics.jsonl").read_text().splitlines() if x]
-    rows = [r for r in rows if "timesteps" in r]
+    every = [json.loads(x) for x in (d / "metrics.jsonl").read_text().splitlines() if x]
+    rows = [r for r in every if "timesteps" in r]
+    made = {0: (0, 0.0)} | {r["update"]: (r["timesteps"], r["wall_s"]) for r in rows}
+    evals = sorted(
+        (made[r["eval_update"]], r["eval_return"])
+        for r in every
+        if r.get("eval_return") is not None and r.get("eval_update") in made
+    )
     out = {"final": summary["final_eval_return"], "updates": summary["updates"]}
     for thr in thresholds:
-        hit = next((r for r in rows if (r.get("eval_return") or -math.inf) >= thr), None)
-        out[f"steps@{thr:g}"] = hit["timesteps"] if hit else math.inf
-        out[f"wall@{thr:g}"] = hit["wall_s"] if hit else math.inf
+        hit = next((at for at, ret in evals if ret >= thr), None)
+        out[f"steps@{thr:g}"] = hit[0] if hit else math.inf
+        out[f"wall@{thr:g}"] = hit[1] if hit else math.inf
     for k in ("delayed_fraction", "mean_staleness"):
         vals = [r[k] for r in rows if r.get(k) is not None]
         out[k] = statistics.fmean(vals) if vals else None
@@ -139,10 +147,11 @@ def table(args, cells: list[tuple[str, int, int]]) -> tuple[str, dict]:
             wall = [f[f"wall@{t:g}"] for f in figs]
             m = med(wall)
             base_wall.setdefault((policy, t), m)
-            speed = base_wall[(policy, t)] / m if m and not math.isinf(m) else math.nan
+            base = base_wall.get((args.baseline or policy, t), m)
+            speed = base / m if m and not math.isinf(m) else math.nan
             row += [
                 fmt(steps, 2, 1e6),
-                fmt(wall, 0),
+                fmt(wall, 1),
                 "-" if math.isnan(speed) or math.isinf(speed) else f"{speed:.1f}×",
             ]
         row += [
@@ -201,6 +210,12 @@ def main() -> int:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--plot", type=Path, default=None)
     ap.add_argument("--table-only", action="store_true")
+    ap.add_argument(
+        "--baseline",
+        default="",
+        help="speed-ups against this policy's smallest W (list it first); default: each "
+        "policy's own smallest W",
+    )
     args = ap.parse_args()
     args.seeds = [int(s) for s in args.seeds.split(",")]
     args.thresholds = [float(t) for t in args.thresholds.split(",")]
