@@ -17,8 +17,8 @@ seed never got there within the budget: the median counts it as infinite; an eva
 at the timesteps and time of the update that made the θ it evaluated, as `dfd-learner table`
 and `plot` place it, not of the later row it was reported on), the speed-up of the
 median virtual time against the policy's smallest W (or `--baseline POLICY`'s), the final
-evaluation (summary.json), and the run means of delayed fraction and staleness. With --plot FILE.png (needs matplotlib) it draws
-virtual time and steps to the first threshold against W.
+evaluation (summary.json), and the run means of delayed fraction and staleness. With --plot
+FILE.png (needs matplotlib) it draws virtual time and steps to the first threshold against W.
 """
 
 from __future__ import annotations
