@@ -65,6 +65,24 @@ def status(*args: str) -> subprocess.CompletedProcess:
     )
 
 
+def status_with_all_alive(run: str, workers: int, *args: str) -> dict:
+    """The run's view once every worker is listed as alive: on a busy machine a worker's status
+    report may be older than the learner's freshness window at any one query, so ask again."""
+    seen: list[subprocess.CompletedProcess] = []
+
+    def ready() -> bool:
+        out = status(*args)
+        seen.append(out)
+        view = parse(out.stdout).get(run) if out.returncode == 0 else None
+        return view is not None and view.get("alive") == workers and len(view["workers"]) == workers
+
+    assert wait_for(ready, WAIT_S), seen[-1].stdout + seen[-1].stderr if seen else "no query"
+    out = seen[-1]
+    views = parse(out.stdout)
+    assert set(views) == {run}, out.stdout  # the run id: the run dir's name
+    return views[run]
+
+
 def check_against_run(view: dict, run_dir: Path, envs: int, workers: int) -> None:
     """What status printed agrees with the run directory the learner wrote afterwards."""
     rows = [m for m in read_metrics(run_dir) if "timesteps" in m]
@@ -107,11 +125,7 @@ def test_status_of_a_run_with_local_workers_then_watch_and_ctrl_c(tmp_path):
         assert wait_for(
             lambda: any((m.get("eval_update") or 0) >= 2 for m in _rows(run_dir)), WAIT_S
         ), (tmp_path / "learner.log").read_text()
-        out = status("--connect", endpoint, "--window-s", "20")
-        assert out.returncode == 0, out.stderr
-        views = parse(out.stdout)
-        assert set(views) == {"run"}, out.stdout  # the run id: the run dir's name
-        view = views["run"]
+        view = status_with_all_alive("run", 2, "--connect", endpoint, "--window-s", "20")
         assert (view["env"], view["method"]) == ("InvertedPendulum-v5", "dfd")
 
         # narrowed to the run, and to a run that does not exist
@@ -171,10 +185,12 @@ def test_status_over_mtls_with_the_shipped_configs(tmp_path):
         # plain TCP reaches nothing: the learner accepts TLS only
         plain = status("--connect", f"tcp/127.0.0.1:{port}", "--timeout-s", "2")
         assert plain.returncode == 1 and "dfd-learner: cannot reach" in plain.stderr, plain
-        out = status("--connect", endpoint, "--zenoh-config", str(client_cfg), "--window-s", "20")
-        assert out.returncode == 0, out.stderr
-        views = parse(out.stdout)
-        assert set(views) == {"secure"}, out.stdout
+        views = {
+            "secure": status_with_all_alive(
+                "secure", 1, "--connect", endpoint, "--zenoh-config", str(client_cfg),
+                "--window-s", "20",
+            )
+        }  # fmt: skip
         assert wait_for(
             lambda: any(
                 m.get("update", 0) > views["secure"]["updates"] + 2 for m in _rows(run_dir)
