@@ -338,9 +338,7 @@ class VirtualCluster:
         self._free_at = done
         self._publish(done)
         evals, self._evals = self._evals, []
-        row = lr.metrics_row(fields, done, evals[-1] if evals else None, len(self.workers), s)
-        self._rows += lr.eval_rows(evals[:-1])
-        self._rows.append(row)
+        self._rows += lr.update_rows(fields, done, evals, len(self.workers), s)
 
     # -------------------------------------------------------------- worker side
     def _send(self, t: float, kind: str, payload: object) -> None:

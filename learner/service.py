@@ -757,6 +757,23 @@ class Learner:
             for u, mean in evals
         ]
 
+    def update_rows(
+        self,
+        fields: dict,
+        wall_s: float,
+        evals: Sequence[tuple[int, float]],
+        workers: int,
+        now: float,
+    ) -> list[dict]:
+        """The metrics.jsonl lines an update writes: the evaluations completed since the last
+        update, all but the newest on rows of their own (`eval_rows`), then the update's own row
+        (`metrics_row`) carrying the newest."""
+        newest = evals[-1] if evals else None
+        return [
+            *self.eval_rows(evals[:-1]),
+            self.metrics_row(fields, wall_s, newest, workers, now),
+        ]
+
     def metrics_row(
         self,
         fields: dict,
@@ -1166,14 +1183,11 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
                 else:
                     learner.theta_skipped += 1
                 wall = learner.wall_s_before + time.monotonic() - t0
-                row = learner.metrics_row(
-                    fields, wall, evals[-1] if evals else None, workers, time.monotonic()
-                )
-                for extra in learner.eval_rows(evals[:-1]):
-                    metrics.write(extra)
+                rows = learner.update_rows(fields, wall, evals, workers, time.monotonic())
                 evals = []
-                metrics.write(row)
-                progress.show(row)
+                for row in rows:
+                    metrics.write(row)
+                progress.show(rows[-1])
                 if (
                     learner.update - last_ckpt_update >= opts.checkpoint_every
                     and time.monotonic() - last_ckpt_t >= CHECKPOINT_MIN_INTERVAL_S
