@@ -67,6 +67,7 @@ def batch_diagnostics(
         "r_ref": float(est.r_ref),
         "r_ref_from_current": bool(est.r_ref_from_current),
         "cohort_reference": est.reference == "cohort",
+        "centered_rms": float(est.centered_rms),
         "nu_over_sigma_eps": None,
         "delayed_weight_share": None,
         "grad_cos_last_step": None,

@@ -78,6 +78,12 @@ DIRECTIONS = ("lambda", "epsilon")
 finite difference about θ_u); "epsilon" — σε_i alone, the perturbation as evaluated about its own
 θ_{u_i} (a stale gradient, as asynchronous SGD uses one; the reference still decides what R̃_i is
 compared with)."""
+COHORT_SCALES = ("batch", "within")
+"""How the cohort reference scales R̃_i − R̃_cohort: "batch" — by the batch's standard deviation,
+the same as the paper's reference (between-θ spread included, which the centring then removes,
+so the step shrinks as that spread grows); "within" — to unit root mean square over the batch,
+i.e. by what the centring leaves, so the weights have the scale of the paper's reference whatever
+share of the batch's variance lies between θs."""
 COHORT_ABOVE_DELAYED = 0.5
 """Results of older θ come back late because their episodes were long, so they score higher than
 the current results for a reason unrelated to their ε, and the paper's R̃_ref turns that into a
@@ -142,6 +148,10 @@ class Estimate:
     """‖λ_i‖²."""
     lambda_dot_nu_n: np.ndarray
     """⟨λ_i, ν_i⟩ with ν_i = θ_u − θ_{u_i} (0 for perturbations of θ_u)."""
+    centered_rms: float = 1.0
+    """Root mean square of R̃_i − reference over the used results, on the batch-standardized
+    scale, before any cohort rescaling: ≈ 1 for the paper's reference, the within-θ share of the
+    batch's spread for the cohort's (0 when all rewards are equal)."""
     reference: str = "paper"
     """The reference this batch used (adaptive resolved to paper or cohort; "ranks" for es,
     "top-b" for ars)."""
@@ -191,6 +201,7 @@ def estimate(
     reward_shift: float = 0.0,
     top_b: int | None = None,
     direction: str = "lambda",
+    cohort_scale: str = "batch",
 ) -> Estimate:
     """Estimate ∇R(θ_u) from a batch of results with the given method (one of METHODS).
 
@@ -207,6 +218,8 @@ def estimate(
 
     `direction` (dfd, one of DIRECTIONS) is what a delayed result points along: the paper's λ_i,
     or its σε_i alone ("epsilon": ν = θ_u − θ_{u_i} is left out of the step and of ‖λ_i‖²).
+
+    `cohort_scale` (one of COHORT_SCALES) is how the cohort reference's centred rewards are scaled.
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
@@ -214,6 +227,8 @@ def estimate(
         raise ValueError(f"unknown reference {reference!r}; expected one of {REFERENCES}")
     if direction not in DIRECTIONS:
         raise ValueError(f"unknown direction {direction!r}; expected one of {DIRECTIONS}")
+    if cohort_scale not in COHORT_SCALES:
+        raise ValueError(f"unknown cohort scale {cohort_scale!r}; expected one of {COHORT_SCALES}")
     theta_u = np.asarray(theta_u)
     if theta_u.ndim != 1 or theta_u.dtype != np.float32:
         raise ValueError(
@@ -340,6 +355,9 @@ def estimate(
             r_ref_from_current = True
         if reference != "cohort":
             centered_n = standardized_n - r_ref
+    centered_rms = float(np.sqrt(np.mean(np.square(centered_n)))) if method != "es" else 1.0
+    if reference == "cohort" and cohort_scale == "within" and centered_rms > 0:
+        centered_n = centered_n / centered_rms
 
     theta_u64 = theta_u.astype(np.float64)
     grad = np.zeros(d)
@@ -408,6 +426,7 @@ def estimate(
         weights_n=weights_n,
         lambda_sq_n=lambda_sq_n,
         lambda_dot_nu_n=lambda_dot_nu_n,
+        centered_rms=centered_rms,
         reference="ranks" if method == "es" else reference,
     )
 

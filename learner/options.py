@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from dfd.learner.batcher import DEFAULT_MAX_STALENESS, ORDERS
-from dfd.learner.estimators import DIRECTIONS, REFERENCES
+from dfd.learner.estimators import COHORT_SCALES, DIRECTIONS, REFERENCES
 from dfd.protocol.policy import INIT_SCHEMES
 
 METHODS = ("dfd", "fd", "es", "ars")
@@ -77,6 +77,10 @@ class LearnerOptions:
     delayed_direction: str = "lambda"
     """dfd: what a delayed result's perturbation points along: lambda (the paper's σε_i + θ_{u_i}
     − θ_u) or epsilon (σε_i alone, a stale gradient about its own θ_{u_i})."""
+    cohort_scale: str = "batch"
+    """dfd/fd, the cohort reference: how a result's reward minus its θ's mean is scaled: batch
+    (by the batch's standard deviation, as the paper's reference) or within (to unit root mean
+    square over the batch: by the spread within θs, which the centring leaves)."""
     lr: float = 0.01
     """Learning rate of the optimizer."""
     lr_scale: str = "none"
@@ -270,6 +274,10 @@ class LearnerOptions:
             self.delayed_direction in DIRECTIONS,
             f"--delayed-direction must be one of {', '.join(DIRECTIONS)}, "
             f"not {self.delayed_direction!r}",
+        )
+        need(
+            self.cohort_scale in COHORT_SCALES,
+            f"--cohort-scale must be one of {', '.join(COHORT_SCALES)}, not {self.cohort_scale!r}",
         )
         need(
             self.lr_scale in LR_SCALES,

@@ -609,6 +609,7 @@ class Learner:
             reward_shift=self.reward_shift,
             top_b=self.opts.ars_top_b if self.opts.method == "ars" else None,
             direction=self.opts.delayed_direction,
+            cohort_scale=self.opts.cohort_scale,
         )
         # Before θ_{u+1} enters the window, which evicts the θ of results max_staleness old.
         diagnostics = batch_diagnostics(batch, est, self.window, self.update, self.opts.sigma)

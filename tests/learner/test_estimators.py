@@ -636,3 +636,66 @@ def test_delayed_direction_option_is_checked() -> None:
     assert LearnerOptions(env="Hopper-v5", delayed_direction="epsilon").validate()
     with pytest.raises(OptionError, match="--delayed-direction must be one of lambda, epsilon"):
         LearnerOptions(env="Hopper-v5", delayed_direction="nu").validate()
+
+
+def test_cohort_scale_within_is_the_cohort_estimate_at_unit_rms(noise: NoiseTable) -> None:
+    """cohort_scale="within": the cohort reference's centred rewards are divided by their root
+    mean square over the batch, so with a large between-θ spread (which centring removes) the
+    step keeps the paper reference's scale; cohort_scale="batch" is the explicit reference."""
+    rng = np.random.default_rng(11)
+    d = 31
+    thetas = theta_history(rng, d, 5, step=0.3)
+    u = len(thetas) - 1
+    w = rng.normal(size=d)
+    staleness = [0] * 6 + [1] * 7 + [2] * 5 + [3] * 1  # a cohort of one: centred to 0
+    base = perturbed_results(rng, noise, thetas, staleness, lambda a: float(w @ a))
+    offset = {u: 0.0, u - 1: 40.0, u - 2: 80.0, u - 3: 120.0}  # between-θ spread dominates
+    results = [Result(r.reward + offset[r.update], r.seed, r.length, r.update) for r in base]
+    batch = run("dfd", results, thetas, noise, reference="cohort")
+    within = run("dfd", results, thetas, noise, reference="cohort", cohort_scale="within")
+    assert_matches(batch.grad, reference_cohort(results, thetas, u, noise, SIGMA))
+    # the explicit centred values and their RMS
+    rewards = np.array([r.reward for r in results])
+    z = (rewards - rewards.mean()) / rewards.std()
+    ups = np.array([r.update for r in results])
+    c = z - np.array([z[ups == v].mean() for v in ups])
+    rms = float(np.sqrt(np.mean(c**2)))
+    assert rms < 0.2  # most of the batch's variance was between θs
+    assert batch.centered_rms == pytest.approx(rms, rel=1e-12)
+    assert within.centered_rms == batch.centered_rms  # reported before the rescaling
+    assert_matches(within.grad, batch.grad / rms)
+    np.testing.assert_allclose(within.weights_n, batch.weights_n / rms, rtol=1e-12)
+    assert within.weights_n[staleness.index(3)] == 0.0
+    # the unshifted batch's within-θ spread is most of its spread: both scales close to the paper's
+    plain = run("dfd", base, thetas, noise, reference="cohort", cohort_scale="within")
+    assert 0.5 < run("dfd", base, thetas, noise, reference="cohort").centered_rms <= 1.0
+    assert plain.grad_norm == pytest.approx(within.grad_norm, rel=0.5)
+
+
+def test_cohort_scale_leaves_the_paper_reference_and_equal_rewards_alone(
+    noise: NoiseTable,
+) -> None:
+    rng = np.random.default_rng(12)
+    thetas = theta_history(rng, 19, 4, step=0.3)
+    results = perturbed_results(rng, noise, thetas, [0, 0, 1, 2, 1, 0, 2, 1], lambda a: a[0])
+    a = run("dfd", results, thetas, noise, reference="paper", cohort_scale="within")
+    b = run("dfd", results, thetas, noise, reference="paper")
+    np.testing.assert_array_equal(a.grad, b.grad)
+    # adaptive applies it only where it resolves to the cohort reference
+    adaptive = run("dfd", results, thetas, noise, reference="adaptive", cohort_scale="within")
+    cohort = run("dfd", results, thetas, noise, reference="cohort", cohort_scale="within")
+    assert adaptive.reference == "cohort"
+    np.testing.assert_array_equal(adaptive.grad, cohort.grad)
+    flat = [Result(5.0, r.seed, r.length, r.update) for r in results]
+    est = run("dfd", flat, thetas, noise, reference="cohort", cohort_scale="within")
+    assert est.centered_rms == 0.0 and not est.grad.any()
+    with pytest.raises(ValueError, match="cohort scale"):
+        run("dfd", results, thetas, noise, reference="cohort", cohort_scale="pooled")
+
+
+def test_cohort_scale_option_is_checked() -> None:
+    from dfd.learner.options import LearnerOptions, OptionError
+
+    assert LearnerOptions(env="Hopper-v5", cohort_scale="within").validate()
+    with pytest.raises(OptionError, match="--cohort-scale must be one of batch, within"):
+        LearnerOptions(env="Hopper-v5", cohort_scale="rms").validate()
