@@ -331,9 +331,8 @@ class VirtualCluster:
 
     def _update(self, s: float) -> None:
         lr = self.learner
-        n = lr.batcher.batch_size
         fields = lr.step()
-        done = s + self.cost.update_s(n)
+        done = s + self.cost.update_s(fields["batch_size"])  # the results this update used
         self._lt = s
         self._free_at = done
         self._publish(done)

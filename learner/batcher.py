@@ -71,11 +71,14 @@ DEFAULT_EVAL_UPDATES = 64
 """Distinct updates whose evaluation returns are tracked at once."""
 DEFAULT_EVAL_EPISODES = 1024
 """Evaluation returns kept per update."""
-ORDERS = ("arrival", "start", "newest")
-"""How batches are formed: in arrival order; whole θ at a time once their episodes are back; or
-in arrival order while the learner keeps up and the newest N once it has fallen behind."""
+ORDERS = ("arrival", "start", "newest", "merge")
+"""How batches are formed: in arrival order; whole θ at a time once their episodes are back; in
+arrival order while the learner keeps up and the newest N once it has fallen behind; or in
+arrival order, every pending result (up to MERGE_MAX_BATCHES × N) in one update once behind."""
 BEHIND_BATCHES = 2
-"""order="newest": with this many batches or more pending, the learner is behind."""
+"""order="newest" or "merge": with this many batches or more pending, the learner is behind."""
+MERGE_MAX_BATCHES = 8
+"""order="merge": the most results one update takes, in batches (bounds an update's time)."""
 
 
 class ThetaWindow:
@@ -468,8 +471,8 @@ class Batcher:
             raise ValueError(f"unknown order {order!r}; expected one of {ORDERS}")
         if order == "start" and method != "dfd":
             raise ValueError("order='start' needs method dfd (fd and es use current results only)")
-        if order == "newest" and method == "ars":
-            raise ValueError("order='newest' does not apply to ars (its batches are pairs)")
+        if order in ("newest", "merge") and method == "ars":
+            raise ValueError(f"order={order!r} does not apply to ars (its batches are pairs)")
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         if max_staleness < 0:
@@ -496,6 +499,8 @@ class Batcher:
         """Results handed out in batches."""
         self.newest_batches = 0
         """order="newest": batches taken from the newest end because the learner was behind."""
+        self.merged_batches = 0
+        """order="merge": updates that took more than one batch because the learner was behind."""
         self.order = order
         self._current_only = method != "dfd"
         """Whether a result of an older θ is DISCARDED (fd, es, ars; the study's batches)."""
@@ -622,6 +627,8 @@ class Batcher:
         order="start": once a θ is closed, every released result (whole θ, however many);
         before, the arrival-order batch. order="newest": with BEHIND_BATCHES batches or more
         pending, the newest `batch_size` (in arrival order); older ones stay pending.
+        order="merge": with BEHIND_BATCHES batches or more pending, the oldest pending results,
+        all of them up to MERGE_MAX_BATCHES × `batch_size`, as one batch.
         A sequence of `Result` (held as columns, which the estimators read directly). For ars:
         the first `batch_size / 2` antithetic pairs to complete, both halves, in arrival order.
         """
@@ -640,6 +647,9 @@ class Batcher:
         elif self.order == "newest" and len(self._pending) >= BEHIND_BATCHES * self.batch_size:
             batch = self._pending.pop_newest(self.batch_size)
             self.newest_batches += 1
+        elif self.order == "merge" and len(self._pending) >= BEHIND_BATCHES * self.batch_size:
+            batch = self._pending.pop(min(len(self._pending), MERGE_MAX_BATCHES * self.batch_size))
+            self.merged_batches += 1
         else:
             batch = self._pending.pop(self.batch_size)
         self.batches += 1
@@ -697,6 +707,7 @@ class Batcher:
         out["batches"] = self.batches
         out["taken"] = self.taken
         out["newest_batches"] = self.newest_batches
+        out["merged_batches"] = self.merged_batches
         return out
 
     def load_counters(self, counters: Mapping[str, int]) -> None:
@@ -715,6 +726,7 @@ class Batcher:
         self.batches = get("batches", 0)
         self.taken = get("taken", 0)
         self.newest_batches = get("newest_batches", 0)
+        self.merged_batches = get("merged_batches", 0)
 
     # -- checkpointing ----------------------------------------------------------------------
 

@@ -63,8 +63,10 @@ class LearnerOptions:
     """With --batch-size auto: the smallest N (also N until workers have reported)."""
     batch_order: str = "arrival"
     """arrival (results in the order they come); newest (arrival order while the learner keeps
-    up, the newest N once two batches or more are pending); or, dfd only, start (each θ's results
-    together, once every worker has moved past it)."""
+    up, the newest N once two batches or more are pending); merge (arrival order while the learner
+    keeps up, every pending result, up to 8 N, in one update once two batches or more are
+    pending); or, dfd only, start (each θ's results together, once every worker has moved past
+    it)."""
     sigma: float = SIGMA
     """Perturbation scale σ: workers evaluate θ + σε (default 0.02; 0.025, ARS's ν, with
     --method ars)."""
@@ -334,8 +336,9 @@ class LearnerOptions:
             f"--batch-order start needs --method dfd, not {self.method}",
         )
         need(
-            self.batch_order != "newest" or self.method != "ars",
-            "--batch-order newest does not apply to --method ars (its batches are pairs)",
+            self.batch_order not in ("newest", "merge") or self.method != "ars",
+            f"--batch-order {self.batch_order} does not apply to --method ars (its batches are "
+            "pairs)",
         )
         need(
             0 < self.batch_per_env < float("inf"),

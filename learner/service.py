@@ -832,6 +832,7 @@ class Learner:
             "theta_skipped": self.theta_skipped,
             "batch_order": self.opts.batch_order,
             "newest_batches": self.batcher.newest_batches,
+            "merged_batches": self.batcher.merged_batches,
             "wall_s": round(wall_s, 3),
             "env_steps_per_s": timesteps / wall_s if wall_s > 0 else 0.0,
             "final_eval_return": final.mean,
