@@ -18,6 +18,11 @@ Reported per offered rate:
   host's CLOCK_MONOTONIC). Not reported for points that lost records;
 * the learner's CPU use (utime + stime / wall) over the window.
 
+`--learner-option NAME="ARGS"` (repeatable) adds a variant of this checkout's learner with those
+extra `serve` options, e.g. `--learner-option merge="--batch-order merge"`, measured point by point
+beside the plain one. Updates may then use more than N results (merge): records used and the
+N-th-result latency follow each update's own batch size from metrics.jsonl.
+
 `--baseline REF` runs the learner of another git revision (its learner/ and protocol/ extracted
 to a temporary directory and put first on PYTHONPATH) point by point next to this checkout's, so
 the ratio comes from one run on the same noisy machine.
@@ -32,6 +37,7 @@ import argparse
 import contextlib
 import json
 import os
+import shlex
 import signal
 import socket
 import subprocess
@@ -311,7 +317,13 @@ def baseline_tree(ref: str, where: Path) -> Path:
 
 
 def run_point(
-    cfg: Config, rate: int, a: argparse.Namespace, tmp: Path, pythonpath: Path | None, tag: str
+    cfg: Config,
+    rate: int,
+    a: argparse.Namespace,
+    tmp: Path,
+    pythonpath: Path | None,
+    tag: str,
+    extra: tuple[str, ...] = (),
 ) -> dict:
     port = free_port()
     run_id = f"load-{cfg.name}-{tag}-{rate}"
@@ -327,7 +339,7 @@ def run_point(
         "--env", cfg.env, "--hidden", cfg.hidden, "--batch-size", str(cfg.batch_size),
         "--total-timesteps", str(10**12), "--eval-episodes", "0",
         "--listen", f"tcp/127.0.0.1:{port}", "--run-id", run_id, "--run-dir", str(run_dir),
-        "--noise-size", str(a.noise_size), "--progress", "log",
+        "--noise-size", str(a.noise_size), "--progress", "log", *extra,
     ]  # fmt: skip
     learner = subprocess.Popen(
         learner_cmd, env=env, stdout=subprocess.DEVNULL, stderr=open(tmp / f"{run_id}.log", "w")
@@ -378,11 +390,19 @@ def run_point(
 
         summary = json.loads(summary_path.read_text())
         counters = load_state(run_dir / "checkpoint.npz").counters
-    return analyse(cfg, rate, a, log, summary, counters, (cpu0, wall0, cpu1, wall1))
+    sizes = {}
+    if (run_dir / "metrics.jsonl").exists():
+        for line in (run_dir / "metrics.jsonl").read_text().splitlines():
+            row = json.loads(line)
+            if "batch_size" in row:
+                sizes[row["update"]] = row["batch_size"]
+    return analyse(cfg, rate, a, log, summary, counters, (cpu0, wall0, cpu1, wall1), sizes)
 
 
-def analyse(cfg, rate, a, log, summary, counters, cpu_window) -> dict:
+def analyse(cfg, rate, a, log, summary, counters, cpu_window, sizes=None) -> dict:
+    """`sizes`: update → results its batch used (metrics.jsonl); N for updates not listed."""
     n = cfg.batch_size
+    sizes = sizes or {}
     cpu0, wall0, cpu1, wall1 = cpu_window
     in_window = [u for u, t in log["theta"] if wall0 <= t <= wall1]
     cpu_updates = in_window[-1] - in_window[0] if len(in_window) > 1 else 0
@@ -391,7 +411,12 @@ def analyse(cfg, rate, a, log, summary, counters, cpu_window) -> dict:
     send_t = np.array(log["send_t"])
     cum = np.arange(1, send_t.size + 1) * log["per_message"]  # records sent up to message k
     theta = [(u, t) for u, t in log["theta"] if lo <= t <= hi]
-    updates_s = (theta[-1][0] - theta[0][0]) / (theta[-1][1] - theta[0][1]) if len(theta) > 1 else 0
+    top = max([u for u, _t in log["theta"]] + [0])
+    # results taken through θ_u: update v (v = 1..u) made θ_v from sizes[v] results
+    taken = np.concatenate([[0], np.cumsum([sizes.get(v, n) for v in range(1, top + 1)])])
+    span = theta[-1][1] - theta[0][1] if len(theta) > 1 else 0.0
+    updates_s = (theta[-1][0] - theta[0][0]) / span if span > 0 else 0
+    used_s = (taken[theta[-1][0]] - taken[theta[0][0]]) / span if span > 0 else 0
     lost_by: dict[str, int] = {}
     lost = None
     if summary is not None:
@@ -407,7 +432,7 @@ def analyse(cfg, rate, a, log, summary, counters, cpu_window) -> dict:
     latency = []
     if lost == 0:
         for u, t in theta:
-            k = int(np.searchsorted(cum, u * n))  # message holding record u·N − 1 (0-based)
+            k = int(np.searchsorted(cum, taken[u]))  # message holding θ_u's last record
             if u >= 1 and k < send_t.size:
                 latency.append(t - send_t[k])
     lat = np.array(latency) * 1e3
@@ -418,7 +443,7 @@ def analyse(cfg, rate, a, log, summary, counters, cpu_window) -> dict:
         "lost": lost,
         "lost_by": lost_by,
         "updates_s": updates_s,
-        "used_s": updates_s * n,
+        "used_s": used_s,
         "p50_ms": float(np.percentile(lat, 50)) if lat.size else None,
         "p99_ms": float(np.percentile(lat, 99)) if lat.size else None,
         "cpu": (cpu1 - cpu0) / (wall1 - wall0),
@@ -459,6 +484,13 @@ def main() -> None:
     p.add_argument("--learner-cpu", type=int, default=0)
     p.add_argument("--client-cpu", type=int, default=1)
     p.add_argument("--baseline", default="", help="git revision to measure side by side")
+    p.add_argument(
+        "--learner-option",
+        action="append",
+        default=[],
+        metavar='NAME="ARGS"',
+        help="a variant of this learner with extra serve options, measured side by side",
+    )
     p.add_argument("--json", type=Path, help="also write the rows here")
     p.add_argument("--cpu", action="store_true", help="only the CPU cost per record and per update")
     p.add_argument("--cpu-rounds", type=int, default=1500, help="updates timed at N = 40")
@@ -478,16 +510,22 @@ def main() -> None:
         variants = [("this", None)]
         if a.baseline:
             variants.insert(0, (a.baseline, baseline_tree(a.baseline, tmp)))
+        extras = {"this": ()}
+        for spec in a.learner_option:
+            name, _, args = spec.partition("=")
+            variants.append((name, None))
+            extras[name] = tuple(shlex.split(args))
         print(f"load before: {os.getloadavg()[0]:.2f}", flush=True)
         if a.cpu:
-            cpu_table(a, variants)
+            cpu_table(a, [v for v in variants if v[0] not in extras or v[0] == "this"])
             print(f"load after: {os.getloadavg()[0]:.2f}", flush=True)
             return
         for name in a.configs.split(","):
             cfg = CONFIGS[name]
             for rate in [int(float(r)) for r in (a.rates or DEFAULT_RATES[name]).split(",")]:
                 for tag, path in variants:
-                    row = run_point(cfg, rate, a, tmp, path, tag.replace("/", "_"))
+                    extra = extras.get(tag, ())
+                    row = run_point(cfg, rate, a, tmp, path, tag.replace("/", "_"), extra)
                     row["learner"] = tag
                     rows.append(row)
                     print(json.dumps(row), flush=True)
