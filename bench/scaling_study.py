@@ -17,7 +17,8 @@ seed never got there within the budget: the median counts it as infinite; an eva
 at the timesteps and time of the update that made the θ it evaluated, as `dfd-learner table`
 and `plot` place it, not of the later row it was reported on), the speed-up of the
 median virtual time against the policy's smallest W (or `--baseline POLICY`'s), the final
-evaluation (summary.json), and the run means of delayed fraction and staleness. With --plot
+evaluation (summary.json), the last and the best evaluation of the run, and the run means of
+delayed fraction and staleness. With --plot
 FILE.png (needs matplotlib) it draws virtual time and steps to the first threshold against W.
 """
 
@@ -93,6 +94,9 @@ def figures(d: Path, thresholds: list[float]) -> dict | None:
         if r.get("eval_return") is not None and r.get("eval_update") in made
     )
     out = {"final": summary["final_eval_return"], "updates": summary["updates"]}
+    by_update = [ret for _at, ret in evals]  # in the order of the θ they evaluated
+    out["last"] = by_update[-1] if by_update else None
+    out["best"] = max(by_update) if by_update else None
     for thr in thresholds:
         hit = next((at for at, ret in evals if ret >= thr), None)
         out[f"steps@{thr:g}"] = hit[0] if hit else math.inf
@@ -124,7 +128,7 @@ def table(args, cells: list[tuple[str, int, int]]) -> tuple[str, dict]:
     head = ["policy", "W", "K", "N (median)", "seeds"]
     for t in thr:
         head += [f"Msteps to {t:g}", f"virtual s to {t:g}", f"speed-up to {t:g}"]
-    head += ["final eval", "delayed", "staleness"]
+    head += ["final eval", "last eval", "best eval", "delayed", "staleness"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     data: dict = {}
     base_wall: dict[tuple[str, float], float] = {}
@@ -156,6 +160,8 @@ def table(args, cells: list[tuple[str, int, int]]) -> tuple[str, dict]:
             ]
         row += [
             fmt([f["final"] for f in figs]),
+            fmt([f["last"] for f in figs]),
+            fmt([f["best"] for f in figs]),
             fmt([f["delayed_fraction"] for f in figs], 2),
             fmt([f["mean_staleness"] for f in figs], 2),
         ]
