@@ -248,10 +248,18 @@ def cell_args(
     return args
 
 
+def _click_exception() -> type[Exception]:
+    """The ClickException class of the click that typer parses with: its own copy inside typer
+    since 0.22, the click package before. Not `import click`: that package may be absent, or
+    another copy whose exceptions typer never raises."""
+    import typer
+
+    return next(c for c in typer.BadParameter.__mro__ if c.__name__ == "ClickException")
+
+
 def validate(opts: SweepOptions, grid_cells: Sequence[Cell]) -> None:
     """Parse every cell's command line as `dfd-learner` would and check its options (and each
     env once), so that a bad value stops the sweep before any cell starts."""
-    import click
     import typer
 
     from dfd.learner.cli import _SIM_ONLY, app, build_options
@@ -269,7 +277,7 @@ def validate(opts: SweepOptions, grid_cells: Sequence[Cell]) -> None:
         args = cell_args(opts, cell, Path("run"), resume=False, port=7447)[1:]
         try:
             ctx = command.make_context(opts.command, list(args), resilient_parsing=False)
-        except click.ClickException as exc:
+        except _click_exception() as exc:
             raise SweepError(f"cell {cell.rel}: {exc.format_message()}") from None
         values = {k: v for k, v in ctx.params.items() if k != "config" and k not in _SIM_ONLY}
         if opts.simulate:

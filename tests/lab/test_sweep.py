@@ -93,6 +93,7 @@ def test_cell_state_follows_the_run_directory(tmp_path: Path) -> None:
         (["--set", "run-dir=x"], "option 'run-dir': set by the sweep"),
         (["--method", "dfd,sgd"], "--method must be one of dfd, fd, es, ars, not 'sgd'"),
         (["--grid", "sigma=0.1,-1"], "--sigma must be > 0"),
+        (["--set", "sigma=abc"], "cell Hopper-v5/dfd/s1: Invalid value for '--sigma'"),
         (["--env", "NoSuchEnv-v9"], "--env 'NoSuchEnv-v9'"),
         (["--grid", "lr=0.1", "--set", "lr=0.2", "--set", "lr"], "expected NAME=VALUE"),
         (["--set", "local-workers=0"], "needs --local-workers >= 1"),
@@ -106,6 +107,29 @@ def test_bad_sweeps_are_one_line_errors_before_any_cell_runs(tmp_path, args, mes
     assert len(lines) == 1 and lines[0].startswith("dfd-learner: error: "), out.stderr
     assert message in lines[0]
     assert not (tmp_path / "o").exists()
+
+
+def test_a_sweep_needs_no_click_package(tmp_path: Path) -> None:
+    """typer parses with its own copy of click; `import click` failing (a clean virtualenv has
+    no click package) changes nothing: a dry run lists its cells, a bad value is one line."""
+    blocked = (
+        "import sys, runpy; sys.modules['click'] = None; "
+        "sys.argv = ['dfd-learner', *sys.argv[1:]]; runpy.run_module('dfd.learner', run_name='__main__')"
+    )
+
+    def run(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run(
+            [sys.executable, "-c", blocked, "sweep", "--out", str(tmp_path / "o"), *args],
+            capture_output=True, text=True, timeout=300, cwd=tmp_path,
+        )
+
+    dry = run("--seed", "1,2", "--method", "dfd,fd", "--dry-run")
+    assert dry.returncode == 0, dry.stderr
+    assert dry.stdout.count("new") == 4, dry.stdout
+    bad = run("--seed", "1", "--set", "sigma=abc")
+    assert bad.returncode == 2, bad.stdout + bad.stderr
+    lines = bad.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("dfd-learner: error: cell Hopper-v5/dfd/s1: "), bad.stderr
 
 
 def test_a_sweep_file_that_is_not_toml_or_has_unknown_keys(tmp_path: Path) -> None:
