@@ -114,13 +114,17 @@ def test_a_sweep_needs_no_click_package(tmp_path: Path) -> None:
     no click package) changes nothing: a dry run lists its cells, a bad value is one line."""
     blocked = (
         "import sys, runpy; sys.modules['click'] = None; "
-        "sys.argv = ['dfd-learner', *sys.argv[1:]]; runpy.run_module('dfd.learner', run_name='__main__')"
+        "sys.argv = ['dfd-learner', *sys.argv[1:]]; "
+        "runpy.run_module('dfd.learner', run_name='__main__')"
     )
 
     def run(*args: str) -> subprocess.CompletedProcess:
         return subprocess.run(
             [sys.executable, "-c", blocked, "sweep", "--out", str(tmp_path / "o"), *args],
-            capture_output=True, text=True, timeout=300, cwd=tmp_path,
+            capture_output=True,
+            text=True,
+            timeout=300,
+            cwd=tmp_path,
         )
 
     dry = run("--seed", "1,2", "--method", "dfd,fd", "--dry-run")
@@ -129,7 +133,8 @@ def test_a_sweep_needs_no_click_package(tmp_path: Path) -> None:
     bad = run("--seed", "1", "--set", "sigma=abc")
     assert bad.returncode == 2, bad.stdout + bad.stderr
     lines = bad.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("dfd-learner: error: cell Hopper-v5/dfd/s1: "), bad.stderr
+    assert len(lines) == 1, bad.stderr
+    assert lines[0].startswith("dfd-learner: error: cell Hopper-v5/dfd/s1: "), bad.stderr
 
 
 def test_a_sweep_file_that_is_not_toml_or_has_unknown_keys(tmp_path: Path) -> None:
