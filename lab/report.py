@@ -303,14 +303,29 @@ def _save(fig, out_stem: Path | str) -> list[Path]:
 
 def study_data(runs: Sequence[Run]) -> dict[str, dict[tuple[int, float], list[float]]]:
     """env → (K, P) → the study scores of its seeds, for the delayed-data study runs among
-    `runs` (others, and study runs without a score, are left out); {} when there are none."""
+    `runs` (others, and study runs without a score, are left out); {} when there are none.
+
+    P = 0 holds nothing back, so its run is the same whatever K (bit for bit in the simulator):
+    its scores, one per seed (the mean where a seed ran at several K), stand in every K group of
+    the env, and the paper's grid needs it at one K only."""
     out: dict[str, dict[tuple[int, float], list[float]]] = defaultdict(lambda: defaultdict(list))
+    zero: dict[str, dict[int | None, list[float]]] = defaultdict(lambda: defaultdict(list))
+    delays: dict[str, set[int]] = defaultdict(set)
     for r in sorted(runs, key=lambda r: (r.env, r.seed or 0, str(r.path))):
         cell = r.study
         score = None if cell is None else r.study_score()
-        if score is not None:
+        if cell is None or score is None:
+            continue
+        delays[r.env].add(cell[0])
+        if cell[1] == 0.0:
+            zero[r.env][r.seed].append(score)
+        else:
             out[r.env][cell].append(score)
-    return {env: dict(out[env]) for env in sorted(out)}
+    for env, by_seed in zero.items():
+        pooled = [statistics.fmean(by_seed[s]) for s in sorted(by_seed, key=lambda s: s or 0)]
+        for k in delays[env]:
+            out[env][(k, 0.0)] = list(pooled)
+    return {env: dict(sorted(out[env].items())) for env in sorted(out)}
 
 
 def plot_fig2(data: dict[str, dict[tuple[int, float], list[float]]], out_stem: Path) -> list[Path]:

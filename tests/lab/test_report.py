@@ -311,6 +311,31 @@ def test_study_data_groups_scores_by_delay_and_fraction(tmp_path: Path) -> None:
     assert study_data(find_runs([tmp_path / "plain"])) == {}
 
 
+def test_study_data_shows_the_all_current_runs_in_every_delay_group(tmp_path: Path) -> None:
+    """P = 0 holds nothing back, so one run per seed (at any K) stands for every K; a seed run
+    at P = 0 under two K counts once, as the mean of the two."""
+
+    def study_run(k: int, p: float, seed: int, score: float) -> None:
+        run = write_run(
+            tmp_path / f"study-delay={k}" / f"study-delayed-fraction={p}" / f"s{seed}",
+            env="Walker2d-v5", method="dfd", seed=seed, evals={0: 1.0, 9: 2.0}, updates=10,
+            batch_size=40, study_delay=k, study_delayed_fraction=p,
+        )  # fmt: skip
+        summary = json.loads((run / "summary.json").read_text())
+        summary.update(study_delay=k, study_delayed_fraction=p, study_score=score)
+        (run / "summary.json").write_text(json.dumps(summary))
+
+    for seed in (124, 125):
+        study_run(1, 0.0, seed, 1000.0 + seed)
+        study_run(1, 0.5, seed, 900.0 + seed)
+        study_run(4, 0.5, seed, 800.0 + seed)
+    study_run(4, 0.0, 125, 1100.0 + 125)  # seed 125 also at K = 4: averaged with K = 1's
+    data = study_data(find_runs([tmp_path]))["Walker2d-v5"]
+    assert list(data) == [(1, 0.0), (1, 0.5), (4, 0.0), (4, 0.5)]
+    assert data[(1, 0.0)] == data[(4, 0.0)] == [1124.0, 1175.0]
+    assert data[(1, 0.5)] == [1024.0, 1025.0] and data[(4, 0.5)] == [924.0, 925.0]
+
+
 @pytest.mark.slow
 def test_plot_of_study_runs_also_writes_fig2(tmp_path: Path) -> None:
     _study(tmp_path / "runs")
