@@ -68,11 +68,17 @@ if TYPE_CHECKING:
     from dfd.learner.batcher import ThetaWindow
 
 METHODS = ("dfd", "fd", "es", "ars")
-REFERENCES = ("paper", "cohort", "adaptive")
+REFERENCES = ("paper", "cohort", "adaptive", "running")
 """What R̃_i is compared with: "paper" — R̃_ref, the estimate of R(θ_u) (below); "cohort" — the
 mean standardized reward of the batch's results evaluated on the same θ_{u_i}; "adaptive" —
 cohort when more than COHORT_ABOVE_DELAYED of the used results are delayed and their episodes
-are not all of one length, else paper."""
+are not all of one length, else paper; "running" — the mean reward of the results of this batch
+and the RUNNING_BATCHES − 1 before it (the `history` the learner passes), one baseline for every
+result whatever θ it came from and whichever batch its episode's length put it in."""
+RUNNING_BATCHES = 4
+"""Batches the running reference averages, this one included: at 64 one-env workers and N = 40,
+160 results, ~2.5 rounds of the episodes in flight, so the short episodes of a θ (back first) and
+its long ones (back batches later) are measured against the same baseline."""
 DIRECTIONS = ("lambda", "epsilon")
 """dfd's direction for a delayed result: "lambda" — the paper's λ_i = σε_i + θ_{u_i} − θ_u (a
 finite difference about θ_u); "epsilon" — σε_i alone, the perturbation as evaluated about its own
@@ -202,6 +208,7 @@ def estimate(
     top_b: int | None = None,
     direction: str = "lambda",
     cohort_scale: str = "batch",
+    history: tuple[float, int] = (0.0, 0),
 ) -> Estimate:
     """Estimate ∇R(θ_u) from a batch of results with the given method (one of METHODS).
 
@@ -220,6 +227,9 @@ def estimate(
     or its σε_i alone ("epsilon": ν = θ_u − θ_{u_i} is left out of the step and of ‖λ_i‖²).
 
     `cohort_scale` (one of COHORT_SCALES) is how the cohort reference's centred rewards are scaled.
+
+    `history` (the running reference) is (sum, count) of the shifted rewards of the results the
+    previous RUNNING_BATCHES − 1 updates used; the baseline is their mean with this batch's.
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
@@ -229,6 +239,9 @@ def estimate(
         raise ValueError(f"unknown direction {direction!r}; expected one of {DIRECTIONS}")
     if cohort_scale not in COHORT_SCALES:
         raise ValueError(f"unknown cohort scale {cohort_scale!r}; expected one of {COHORT_SCALES}")
+    history_sum, history_count = float(history[0]), int(history[1])
+    if history_count < 0 or not np.isfinite(history_sum):
+        raise ValueError(f"history must be a finite sum and a count >= 0, got {history}")
     theta_u = np.asarray(theta_u)
     if theta_u.ndim != 1 or theta_u.dtype != np.float32:
         raise ValueError(
@@ -345,7 +358,10 @@ def estimate(
             selected = bool(np.any(lengths != lengths[0]))
             many_delayed = n - n_current > COHORT_ABOVE_DELAYED * n
             reference = "cohort" if selected and many_delayed else "paper"
-        if reference == "cohort":
+        if reference == "running":
+            baseline = (history_sum + float(reward_n.sum())) / (history_count + n)
+            r_ref = (baseline - reward_mean) / reward_std
+        elif reference == "cohort":
             # each θ_{u_i}'s results centred on their own mean: no contrast between cohorts
             groups, inverse, sizes = np.unique(update_n, return_inverse=True, return_counts=True)
             sums = np.bincount(inverse, weights=standardized_n, minlength=groups.size)

@@ -71,7 +71,8 @@ class LearnerOptions:
     """Perturbation scale σ: workers evaluate θ + σε (default 0.02; 0.025, ARS's ν, with
     --method ars)."""
     reference: str = "auto"
-    """dfd's baseline for R̃_i: paper (R̃_ref), cohort (same-θ_{u_i} mean), adaptive or auto."""
+    """dfd's baseline for R̃_i: paper (R̃_ref), cohort (same-θ_{u_i} mean), adaptive, running
+    (the mean reward of this batch and the 3 before it, the same for every result) or auto."""
     reward_shift: float | str = "auto"
     """Subtracted per env step from training rewards (R − shift × length; eval returns unchanged);
     auto: the env's alive bonus (Hopper-v5 1, Humanoid-v5 5) with --batch-size auto or ars,

@@ -60,7 +60,7 @@ from dfd.learner.batcher import (
 )
 from dfd.learner.diagnostics import batch_diagnostics
 from dfd.learner.display import Progress
-from dfd.learner.estimators import estimate
+from dfd.learner.estimators import RUNNING_BATCHES, estimate
 from dfd.learner.figures import fmt_count, fmt_return, fmt_sig
 from dfd.learner.final_eval import (
     MIN_EVALS,
@@ -195,6 +195,9 @@ class Learner:
                 o.initial_batch_size, o.max_staleness, o.method, order=o.batch_order
             )
         self.evals = EvalTracker()
+        # (sum, count) of the shifted rewards of the last batches, for --reference running;
+        # not checkpointed: a resumed run rebuilds it over its first RUNNING_BATCHES − 1 updates
+        self._running: deque[tuple[float, int]] = deque(maxlen=RUNNING_BATCHES - 1)
         self.obs_stat = RunningStat(self.spec.obs_dim)
         self.obs_snapshot = (
             np.zeros(self.spec.obs_dim, np.float32),
@@ -610,7 +613,12 @@ class Learner:
             top_b=self.opts.ars_top_b if self.opts.method == "ars" else None,
             direction=self.opts.delayed_direction,
             cohort_scale=self.opts.cohort_scale,
+            history=(
+                math.fsum(t for t, _ in self._running),
+                sum(c for _, c in self._running),
+            ),
         )
+        self._running.append((est.reward_mean * est.used, est.used))
         # Before θ_{u+1} enters the window, which evicts the θ of results max_staleness old.
         diagnostics = batch_diagnostics(batch, est, self.window, self.update, self.opts.sigma)
         step = self.optimizer.step(est.grad)

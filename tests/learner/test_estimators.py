@@ -699,3 +699,67 @@ def test_cohort_scale_option_is_checked() -> None:
     assert LearnerOptions(env="Hopper-v5", cohort_scale="within").validate()
     with pytest.raises(OptionError, match="--cohort-scale must be one of batch, within"):
         LearnerOptions(env="Hopper-v5", cohort_scale="rms").validate()
+
+
+def reference_running(
+    results: list[Result], thetas, u: int, noise: NoiseTable, sigma: float, history
+) -> np.ndarray:
+    """The running reference by hand: every result against one baseline, the mean reward of
+    this batch and the history's results, on the batch's standardized scale."""
+    d = thetas[u].size
+    rewards = np.array([r.reward for r in results])
+    mean, std = rewards.mean(), rewards.std()
+    baseline = (history[0] + rewards.sum()) / (history[1] + rewards.size)
+    g = np.zeros(d)
+    for r, reward in zip(results, rewards, strict=True):
+        offset, sign = offset_sign(r.seed)
+        lam = (
+            sigma * sign * noise.get(offset, d).astype(np.float64)
+            + thetas[r.update].astype(np.float64)
+            - thetas[u].astype(np.float64)
+        )
+        g += ((reward - mean) / std - (baseline - mean) / std) * lam / (lam @ lam)
+    return g / len(results)
+
+
+def test_running_reference_matches_per_sample_reference(noise: NoiseTable) -> None:
+    d = 29
+    rng = np.random.default_rng(11)
+    thetas = theta_history(rng, d, updates=6, step=0.1)
+    results = perturbed_results(
+        rng, noise, thetas, list(rng.integers(0, 4, size=40)), lambda a: rng.normal() + 3.0
+    )
+    u = len(thetas) - 1
+    for history in ((0.0, 0), (123.0, 120), (-40.0, 80)):
+        est = run("dfd", results, thetas, noise, reference="running", history=history)
+        assert_matches(est.grad, reference_running(results, thetas, u, noise, SIGMA, history))
+        rewards = np.array([r.reward for r in results])
+        baseline = (history[0] + rewards.sum()) / (history[1] + rewards.size)
+        assert est.r_ref == pytest.approx((baseline - rewards.mean()) / rewards.std())
+        assert not est.r_ref_from_current
+    # no history: the baseline is the batch's own mean, i.e. the paper's all-delayed case
+    est = run("dfd", results, thetas, noise, reference="running")
+    assert est.r_ref == pytest.approx(0.0, abs=1e-12)
+
+
+def test_running_reference_is_one_baseline_for_every_cohort(noise: NoiseTable) -> None:
+    """The baseline comes from the history with this batch, not from this batch's mix of θs: a
+    history far below the batch makes every weight positive, one far above every weight
+    negative (the cohort reference would centre each θ on itself); a non-finite history is an
+    error."""
+    d = 17
+    rng = np.random.default_rng(3)
+    thetas = theta_history(rng, d, updates=4, step=0.05)
+    stale = [0] * 10 + [2] * 30
+    results = perturbed_results(rng, noise, thetas, stale, lambda a: 0.0)
+    results = [
+        Result(r.reward + (500.0 if r.update < 3 else 100.0) + rng.normal(), r.seed, r.length,
+               r.update)
+        for r in results
+    ]  # fmt: skip
+    low = run("dfd", results, thetas, noise, reference="running", history=(-1000.0 * 120, 120))
+    high = run("dfd", results, thetas, noise, reference="running", history=(1000.0 * 120, 120))
+    # a baseline far below the batch makes every weight positive, far above every weight negative
+    assert np.all(low.weights_n > 0) and np.all(high.weights_n < 0)
+    with pytest.raises(ValueError, match="history"):
+        run("dfd", results, thetas, noise, reference="running", history=(float("nan"), 3))
