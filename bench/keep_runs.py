@@ -5,7 +5,8 @@
 Each run directory under SRC (one holding metrics.jsonl and config.toml) is copied to the same
 relative path under DST with its config.toml and summary.json as they are and metrics.jsonl cut
 to the fields the reports and docs use (update, timesteps, wall_s, the evaluation, batch size,
-delayed fraction, staleness, the batch's mean return and length): about a tenth of the size.
+delayed fraction, staleness, the batch's mean return and length; floats to 7 significant
+digits, absent ones left out): about a quarter of the size.
 Checkpoints and logs are left behind. `dfd-learner table DST` and `dfd-learner plot DST` then
 give the same tables and figures as on SRC.
 """
@@ -33,6 +34,11 @@ FIELDS = (
 )
 
 
+def _short(value: object) -> object:
+    """Floats to 7 significant digits (float32's precision; returns to 0.01 below 100,000)."""
+    return float(f"{value:.7g}") if isinstance(value, float) else value
+
+
 def keep(src: Path, dst: Path) -> list[Path]:
     kept = []
     for metrics in sorted(src.rglob("metrics.jsonl")):
@@ -51,7 +57,7 @@ def keep(src: Path, dst: Path) -> list[Path]:
                 except json.JSONDecodeError:
                     continue  # a line cut by a kill: the readers skip it too
                 if isinstance(row, dict):
-                    slim = {k: row[k] for k in FIELDS if k in row}
+                    slim = {k: _short(row[k]) for k in FIELDS if row.get(k) is not None}
                     fout.write(json.dumps(slim, separators=(",", ":")) + "\n")
         kept.append(out)
     return kept
