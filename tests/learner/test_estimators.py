@@ -77,6 +77,17 @@ def perturbed_results(
     return out
 
 
+def explicit_lambda(r: Result, thetas, u: int, noise: NoiseTable, sigma: float) -> np.ndarray:
+    """λ_i = σ s_i ε_i + θ_{u_i} − θ_u in float64, one result at a time."""
+    offset, sign = offset_sign(r.seed)
+    d = thetas[u].size
+    return (
+        sigma * sign * noise.get(offset, d).astype(np.float64)
+        + thetas[r.update].astype(np.float64)
+        - thetas[u].astype(np.float64)
+    )
+
+
 def reference_fd(
     method: str,
     results: list[Result],
@@ -98,12 +109,7 @@ def reference_fd(
     current = [r.update == u for r in used]
     r_ref = standardized[current].mean() if 5 * sum(current) >= len(used) else 0.0
     for r, r_std in zip(used, standardized, strict=True):
-        offset, sign = offset_sign(r.seed)
-        lam = (
-            sigma * sign * noise.get(offset, d).astype(np.float64)
-            + thetas[r.update].astype(np.float64)
-            - thetas[u].astype(np.float64)
-        )
+        lam = explicit_lambda(r, thetas, u, noise, sigma)
         g += (r_std - r_ref) * lam / (lam @ lam)
     return g / len(used)
 
@@ -412,12 +418,7 @@ def reference_cohort(results, thetas, u, noise, sigma) -> np.ndarray:
     g = np.zeros(d)
     for r, r_std in zip(results, standardized, strict=True):
         same = [s for q, s in zip(results, standardized, strict=True) if q.update == r.update]
-        offset, sign = offset_sign(r.seed)
-        lam = (
-            sigma * sign * noise.get(offset, d).astype(np.float64)
-            + thetas[r.update].astype(np.float64)
-            - thetas[u].astype(np.float64)
-        )
+        lam = explicit_lambda(r, thetas, u, noise, sigma)
         g += (r_std - np.mean(same)) * lam / (lam @ lam)
     return g / len(results)
 
@@ -712,12 +713,7 @@ def reference_running(
     baseline = (history[0] + rewards.sum()) / (history[1] + rewards.size)
     g = np.zeros(d)
     for r, reward in zip(results, rewards, strict=True):
-        offset, sign = offset_sign(r.seed)
-        lam = (
-            sigma * sign * noise.get(offset, d).astype(np.float64)
-            + thetas[r.update].astype(np.float64)
-            - thetas[u].astype(np.float64)
-        )
+        lam = explicit_lambda(r, thetas, u, noise, sigma)
         g += ((reward - mean) / std - (baseline - mean) / std) * lam / (lam @ lam)
     return g / len(results)
 
