@@ -88,6 +88,9 @@ class LearnerOptions:
     """Learning rate of the optimizer."""
     lr_scale: str = "none"
     """With --batch-size auto: none (--lr at every N) or sqrt (--lr × √(N / --batch-min))."""
+    adam_beta1: float = 0.9
+    """Adam's β1, the decay of its first moment (the paper's 0.9; 0 is RMSProp-like, no momentum).
+    Asynchronous updates on stale gradients act like extra momentum, which a smaller β1 offsets."""
     optimizer: str = "auto"
     """Update rule: adam (β 0.9/0.999, ε 1e-8, gradient ascent), sgd, or auto: sgd (ARS's step
     θ += lr × g) for ars, adam otherwise."""
@@ -285,6 +288,14 @@ class LearnerOptions:
         need(
             self.lr_scale in LR_SCALES,
             f"--lr-scale must be one of {', '.join(LR_SCALES)}, not {self.lr_scale!r}",
+        )
+        need(
+            0.0 <= self.adam_beta1 < 1.0,
+            f"--adam-beta1 must be in [0, 1), got {self.adam_beta1}",
+        )
+        need(
+            self.adam_beta1 == 0.9 or self.resolved_optimizer == "adam",
+            f"--adam-beta1 is Adam's; the optimizer here is {self.resolved_optimizer}",
         )
         need(self.mode in ("peer", "client"), f"--mode must be peer or client, not {self.mode!r}")
         need(self.progress in ("auto", "bar", "log"), "--progress must be auto, bar or log")

@@ -163,7 +163,8 @@ class Learner:
 
     def __post_init__(self) -> None:
         o = self.opts
-        self.optimizer = make_optimizer(o.resolved_optimizer, self.spec.num_params, o.lr)
+        extra = {"beta1": o.adam_beta1} if o.resolved_optimizer == "adam" else {}
+        self.optimizer = make_optimizer(o.resolved_optimizer, self.spec.num_params, o.lr, **extra)
         # The optimizer's θ. Between keyframes `theta` (what workers evaluate, what results are
         # paired with) follows it by sign deltas, the remainder carried to the next delta.
         self.theta_target = self.theta
