@@ -101,6 +101,7 @@ def serve(
     checkpoint_every: Annotated[int, _opt("checkpoint_every")] = _D.checkpoint_every,
     obs_clip: Annotated[float, _opt("obs_clip")] = _D.obs_clip,
     keyframe_every: Annotated[int, _opt("keyframe_every")] = _D.keyframe_every,
+    theta_delta: Annotated[str, _opt("theta_delta")] = _D.theta_delta,
     progress: Annotated[str, _opt("progress")] = _D.progress,
     tensorboard: Annotated[Path | None, _opt("tensorboard")] = None,
     config: Annotated[
@@ -175,6 +176,7 @@ def simulate(
     noise_seed: Annotated[int, _opt("noise_seed")] = _D.noise_seed,
     obs_clip: Annotated[float, _opt("obs_clip")] = _D.obs_clip,
     keyframe_every: Annotated[int, _opt("keyframe_every")] = _D.keyframe_every,
+    theta_delta: Annotated[str, _opt("theta_delta")] = _D.theta_delta,
     tensorboard: Annotated[Path | None, _opt("tensorboard")] = None,
     progress: Annotated[str, _opt("progress")] = _D.progress,
     workers: Annotated[int, typer.Option("--workers", help="Simulated worker processes W.")] = 2,

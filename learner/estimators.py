@@ -56,7 +56,7 @@ are measured.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from fractions import Fraction
 from typing import TYPE_CHECKING, Protocol
 
@@ -166,6 +166,24 @@ class Estimate:
     unpaired: int = 0
     """ars: results of θ_u whose antithetic partner was not in the batch (dropped; included in
     `discarded`)."""
+    offsets_n: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    """The used results' noise offsets, in the order of the `*_n` arrays."""
+    signs_n: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """The used results' signs s_i (±1.0)."""
+    nu_updates: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    """The older updates u_k whose ν_k = θ_u − θ_{u_k} enters the step, increasing."""
+    nu_coefs: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """Σ_{i of u_k} w_i for each of `nu_updates`: together with the above, the estimate's linear
+    form grad = (Σ_i σ s_i w_i ε_i − Σ_k nu_coefs[k] ν_k) / used (:meth:`linear_form`)."""
+
+    def linear_form(
+        self, sigma: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+        """(offsets, coefs, group updates, group coefs, divisor) with grad = (Σ_i coefs[i]
+        ε_{offsets[i]} − Σ_k group_coefs[k] ν_k) / divisor, the form an exact replay of the
+        update carries (dfd.protocol.replay); an estimate of nothing has divisor 1."""
+        coefs = sigma * self.signs_n * self.weights_n
+        return self.offsets_n, coefs, self.nu_updates, self.nu_coefs, float(max(1, self.used))
 
     @property
     def grad_norm(self) -> float:
@@ -387,6 +405,8 @@ def estimate(
     if isinstance(data, np.ndarray) and data.dtype == np.float32 and data.shape == (noise.size,):
         table = data
     group_updates, group_of = np.unique(update_n, return_inverse=True)
+    nu_updates: list[int] = []
+    nu_coefs: list[float] = []
     for k, u_k in enumerate(group_updates):
         delayed_nu = u_k != update and direction == "lambda"
         nu = theta_u64 - _window_theta(window, int(u_k), d) if delayed_nu else None
@@ -419,6 +439,8 @@ def estimate(
             lambda_dot_nu_n[idx] = sigma * s * eps_nu - nu_sq
         if nu is not None:
             grad -= w_sum * nu
+            nu_updates.append(int(u_k))
+            nu_coefs.append(w_sum)
     grad /= n
 
     delayed = n - n_current
@@ -444,6 +466,10 @@ def estimate(
         lambda_dot_nu_n=lambda_dot_nu_n,
         centered_rms=centered_rms,
         reference="ranks" if method == "es" else reference,
+        offsets_n=offset_n,
+        signs_n=sign_n,
+        nu_updates=np.array(nu_updates, dtype=np.int64),
+        nu_coefs=np.array(nu_coefs),
     )
 
 
@@ -569,6 +595,8 @@ def _estimate_ars(
         reference="top-b",
         directions=directions,
         unpaired=unpaired,
+        offsets_n=offset_n[used_i],
+        signs_n=sign_n[used_i],
     )
 
 

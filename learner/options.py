@@ -26,6 +26,7 @@ from dfd.protocol.policy import INIT_SCHEMES
 
 METHODS = ("dfd", "fd", "es", "ars")
 OPTIMIZERS = ("adam", "sgd")
+THETA_DELTAS = ("sign", "replay")
 SIGMA = 0.02
 """σ of the DFD paper (Table 3), the default of dfd, fd and es."""
 ARS_SIGMA = 0.025
@@ -145,7 +146,12 @@ class LearnerOptions:
     obs_clip: float = 5.0
     """Standardized observations are clipped to ±this."""
     keyframe_every: int = 1
-    """θ in full every this many updates, sign deltas between (1: always; 500 for a thin link)."""
+    """θ in full every this many updates, --theta-delta between (1: always; 500 for a thin link)."""
+    theta_delta: str = "sign"
+    """With --keyframe-every > 1, what goes between keyframes: sign (about a bit per parameter; the
+    learner adopts the quantized θ, which trails the optimizer's) or replay (the update's noise
+    offsets and weights, ~16 B per result: workers recompute θ_{u+1} bit for bit, so the θ
+    evaluated is the optimizer's)."""
     progress: str = "auto"
     """Progress display: auto (a bar when stderr is a terminal, else a log line every 5 s), bar
     or log."""
@@ -370,6 +376,10 @@ class LearnerOptions:
         need(
             self.checkpoint_every >= 1,
             f"--checkpoint-every must be >= 1, got {self.checkpoint_every}",
+        )
+        need(
+            self.theta_delta in THETA_DELTAS,
+            f"--theta-delta must be one of {', '.join(THETA_DELTAS)}, not {self.theta_delta!r}",
         )
         need(self.keyframe_every >= 1, f"--keyframe-every must be >= 1, got {self.keyframe_every}")
         need(self.noise_size >= 1024, f"--noise-size must be >= 1024, got {self.noise_size}")

@@ -41,7 +41,7 @@ import sys
 import threading
 import time
 from collections import Counter, deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from itertools import chain
 from pathlib import Path
@@ -60,7 +60,7 @@ from dfd.learner.batcher import (
 )
 from dfd.learner.diagnostics import batch_diagnostics
 from dfd.learner.display import Progress
-from dfd.learner.estimators import RUNNING_BATCHES, estimate
+from dfd.learner.estimators import RUNNING_BATCHES, Estimate, estimate
 from dfd.learner.figures import fmt_count, fmt_return, fmt_sig
 from dfd.learner.final_eval import (
     MIN_EVALS,
@@ -70,7 +70,7 @@ from dfd.learner.final_eval import (
     study_score,
 )
 from dfd.learner.metrics import MetricsLog
-from dfd.learner.optim import make_optimizer
+from dfd.learner.optim import Adam, make_optimizer
 from dfd.learner.options import LearnerOptions
 from dfd.learner.progress import UpdateRate
 from dfd.learner.state import LearnerState, StateError, load_state, restore_rng, save_state
@@ -89,6 +89,7 @@ from dfd.protocol.records import (
     result_fields,
     split_seed,
 )
+from dfd.protocol.replay import ReplayDelta, ReplayState, apply_replay, encode_replay, encode_state
 from dfd.protocol.runconfig import RunConfig, encode_run_config
 from dfd.protocol.status import (
     LearnerStatus,
@@ -171,6 +172,9 @@ class Learner:
         self._delta: tuple[int, np.ndarray, np.ndarray] | None = (
             None  # (base update, scales, signs)
         )
+        # With --theta-delta replay: (base update, the ReplayDelta fields but the obs statistics,
+        # eval quota and digest, which are θ_{u+1}'s keyframe's, known when it is published).
+        self._replay: tuple[int, dict] | None = None
         self.reward_shift = o.resolved_reward_shift
         self.window = ThetaWindow(o.max_staleness)
         self.window.push(self.update, self.theta)
@@ -622,14 +626,17 @@ class Learner:
         self._running.append((est.reward_mean * est.used, est.used))
         # Before θ_{u+1} enters the window, which evicts the θ of results max_staleness old.
         diagnostics = batch_diagnostics(batch, est, self.window, self.update, self.opts.sigma)
-        step = self.optimizer.step(est.grad)
-        target = (self.theta_target.astype(np.float64) + step).astype(np.float32)
-        if self.opts.keyframe_every > 1:
-            scales, signs = quantize_delta(target, self.theta, DEFAULT_CHUNK)
-            self._delta = (self.update, scales, signs)
-            self.theta = apply_delta(self.theta, scales, signs, DEFAULT_CHUNK)
+        if self.replaying:  # exact: workers recompute this θ, so it is the optimizer's
+            target = self.theta = self._replay_step(est)
         else:
-            self.theta = target
+            step = self.optimizer.step(est.grad)
+            target = (self.theta_target.astype(np.float64) + step).astype(np.float32)
+            if self.opts.keyframe_every > 1:
+                scales, signs = quantize_delta(target, self.theta, DEFAULT_CHUNK)
+                self._delta = (self.update, scales, signs)
+                self.theta = apply_delta(self.theta, scales, signs, DEFAULT_CHUNK)
+            else:
+                self.theta = target
         self.theta_target = target
         self.update += 1
         self.window.push(self.update, self.theta)
@@ -655,6 +662,109 @@ class Learner:
         if self.opts.study:
             fields["delayed_count"] = est.delayed  # the study's n_d, 0 during the warm-up
         return fields
+
+    @property
+    def replaying(self) -> bool:
+        """Whether θ travels as exact replays between keyframes (--theta-delta replay)."""
+        return self.opts.keyframe_every > 1 and self.opts.theta_delta == "replay"
+
+    def _replay_step(self, est: Estimate) -> np.ndarray:
+        """θ_{u+1} as workers will recompute it: the estimate's linear form through
+        dfd.protocol.replay's arithmetic (fixed order, no BLAS), the optimizer's state advanced
+        to match. The estimate's own `grad` (BLAS passes) differs from it in the last bits."""
+        offsets, coefs, groups, group_coefs, divisor = est.linear_form(self.opts.sigma)
+        opt = self.optimizer
+        t = opt.t + 1
+        if isinstance(opt, Adam):
+            scalars = {
+                "optimizer": "adam",
+                "lr": opt.lr,
+                "beta1": opt.beta1,
+                "beta2": opt.beta2,
+                "eps": opt.eps,
+                "bc1": 1.0 - opt.beta1**t,
+                "bc2": 1.0 - opt.beta2**t,
+            }
+            moments = (opt.m, opt.v)
+        else:
+            if getattr(opt, "momentum", 0.0) != 0.0:
+                raise ValueError("--theta-delta replay cannot replay SGD with momentum")
+            scalars, moments = {"optimizer": "sgd", "lr": opt.lr}, None
+        mean, std = self.obs_snapshot
+        fields = {
+            "incarnation": self.incarnation,
+            "base_update": self.update,
+            "num_params": self.spec.num_params,
+            "obs_clip": self.opts.obs_clip,
+            "divisor": divisor,
+            "offsets": offsets,
+            "coefs": coefs,
+            "group_updates": groups,
+            "group_coefs": group_coefs,
+            **scalars,
+        }
+        out, new_moments = apply_replay(
+            self._theta_msg(0),
+            ReplayDelta(obs_mean=mean, obs_std=std, **fields),
+            self.window,
+            moments,
+            self.noise,
+            verify=False,
+        )
+        if new_moments is not None:
+            opt.m, opt.v = new_moments
+        opt.t = t
+        self._replay = (self.update, fields)
+        return out.theta
+
+    def replay_state(self, keyframe: ThetaMessage) -> Callable[[], bytes]:
+        """What the latest-θ query answers under replay, encoded only when asked: θ_u with the
+        optimizer's moments and the older θs later replays may reference. It holds references
+        to this update's arrays, which later updates replace but never modify."""
+        opt = self.optimizer
+        moments = (opt.m, opt.v) if isinstance(opt, Adam) else (None, None)
+        window = [(u, th) for u, th in self.window if u < self.update]
+        name = "adam" if isinstance(opt, Adam) else "sgd"
+        t = opt.t
+
+        def encode() -> bytes:
+            return encode_state(
+                ReplayState(
+                    message=keyframe,
+                    optimizer=name,
+                    m=moments[0],
+                    v=moments[1],
+                    t=t,
+                    window=window,
+                )
+            )
+
+        return encode
+
+    def theta_payloads(self, workers: int) -> tuple[list[bytes], ThetaMessage | bytes | Callable]:
+        """(what to publish for θ_u, in order; what the latest-θ query answers). Under replay:
+        the replay that made θ_u, then, every --keyframe-every updates, θ_u's keyframe too (a
+        follower already at θ_u ignores it; one that lost its state can evaluate θ_u at once);
+        the query answers with the replay state. Otherwise :meth:`theta_wire`'s one message."""
+        if not self.replaying:
+            payload, query = self.theta_wire(workers)
+            return [payload], query
+        keyframe = self.theta_message(workers)
+        state = self.replay_state(keyframe)
+        replay = self._replay
+        if replay is None or replay[0] + 1 != self.update:
+            return [encode_theta(keyframe)], state
+        wire = ReplayDelta(
+            obs_mean=keyframe.obs_mean,
+            obs_std=keyframe.obs_std,
+            eval_quota=keyframe.eval_quota,
+            digest=keyframe.digest,
+            **replay[1],
+        )
+        payloads = [encode_replay(wire)]
+        if self.update % self.opts.keyframe_every == 0:
+            payloads.append(encode_theta(keyframe))
+        return payloads, state
 
     def publish_due(self, workers: int) -> bool:
         """Whether θ_u must go on the wire now. Not when the learner is behind, i.e. the next
@@ -686,10 +796,13 @@ class Learner:
     def theta_message(self, workers: int) -> ThetaMessage:
         """θ_u as broadcast to `workers` worker processes; with an evaluation quota, each of
         them runs that many episodes, all of which the evaluation then waits for."""
-        mean, std = self.obs_snapshot
         quota = self.eval_quota(workers)
         if quota:
             self.evals.expect(self.update, quota * max(1, workers))
+        return self._theta_msg(quota)
+
+    def _theta_msg(self, quota: int) -> ThetaMessage:
+        mean, std = self.obs_snapshot
         return ThetaMessage(
             incarnation=self.incarnation,
             update=self.update,
@@ -1189,7 +1302,9 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
                 fields = learner.step()
                 workers = transport.worker_count
                 if learner.publish_due(workers):
-                    transport.publish_theta(*learner.theta_wire(workers))
+                    payloads, query = learner.theta_payloads(workers)
+                    for payload in payloads:
+                        transport.publish_theta(payload, query)
                     last_theta_t = time.monotonic()
                 else:
                     learner.theta_skipped += 1

@@ -22,7 +22,7 @@ from __future__ import annotations
 import logging
 import threading
 from collections import deque
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -180,6 +180,8 @@ class LearnerTransport:
             if isinstance(keyframe, ThetaMessage):
                 # encoded once per θ asked for, not once per update (most are sent as deltas)
                 keyframe = self._keyframe = encode_theta(keyframe)
+            elif callable(keyframe):  # a replay state, encoded once when first asked for
+                keyframe = self._keyframe = keyframe()
         if keyframe is not None:
             query.reply(self.keys.latest_theta, keyframe)
 
@@ -204,9 +206,12 @@ class LearnerTransport:
         """What the ``learner_status`` queryable answers from now on (the loop's latest)."""
         self._status_bytes = payload
 
-    def publish_theta(self, payload: bytes, keyframe: ThetaMessage | bytes) -> None:
-        """Put ``payload`` (θ_u's keyframe or delta) on the θ key; ``keyframe`` (a message, or
-        its encoding when ``payload`` is that) is what the ``latest_theta`` queryable answers."""
+    def publish_theta(
+        self, payload: bytes, keyframe: ThetaMessage | bytes | Callable[[], bytes]
+    ) -> None:
+        """Put ``payload`` (θ_u's keyframe, delta or replay) on the θ key; ``keyframe`` (a
+        message, its encoding when ``payload`` is that, or a function that encodes the replay
+        state) is what the ``latest_theta`` queryable answers."""
         with self._lock:
             self._keyframe = keyframe
         self._theta_pub.put(payload)

@@ -1,7 +1,8 @@
 """dfd.protocol: everything a learner and a worker must agree on bit for bit.
 
 Result records (:mod:`.records`), the shared noise table (:mod:`.noise`), the θ broadcast
-(:mod:`.codec`), the policy's parameter layout and forward pass (:mod:`.policy`), observation
+(:mod:`.codec`; between keyframes sign deltas, :mod:`.delta`, or exact replays of each update,
+:mod:`.replay`), the policy's parameter layout and forward pass (:mod:`.policy`), observation
 statistics (:mod:`.normalizer`), the run config (:mod:`.runconfig`) and every Zenoh key
 (:mod:`.keys`). Every decoder raises :class:`ProtocolError` and nothing else on bad input.
 """

@@ -254,6 +254,7 @@ def _work(
                         f"the learner's"
                     )
                 engine = _build_engine(cfg, noise, opts, seed)
+                t.set_replay_context(noise, cfg.max_staleness + 1)
                 theta_inc, theta_update = msg.incarnation, -1
                 busy_mark = (engine.busy_s, time.monotonic())
                 log.info(

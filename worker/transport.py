@@ -34,10 +34,18 @@ from pathlib import Path
 
 import zenoh
 
-from dfd.protocol.codec import ThetaMessage, decode_theta
-from dfd.protocol.delta import Outcome, ThetaFollower, decode_theta_stream
+from dfd.protocol.codec import ThetaMessage
+from dfd.protocol.delta import (
+    DELTA_FORMAT,
+    Outcome,
+    ThetaDelta,
+    ThetaFollower,
+    decode_theta_stream,
+)
 from dfd.protocol.errors import ProtocolError
 from dfd.protocol.keys import DISCOVER_CONFIG, Keys
+from dfd.protocol.noise import NoiseTable
+from dfd.protocol.replay import ReplayDelta, ReplayFollower, ReplayState, decode_replay_stream
 from dfd.protocol.runconfig import RunConfig, decode_run_config
 from dfd.protocol.zenoh_config import build_config
 
@@ -51,12 +59,22 @@ KEYFRAME_MIN_GAP_S = 0.1
 """Keyframe queries start at most this often, whatever the learner answers."""
 
 
+def decode_theta_message(data: bytes) -> ThetaMessage | ThetaDelta | ReplayDelta | ReplayState:
+    """Whatever the learner's θ key or query carries: a keyframe, a sign delta, a replay or a
+    replay state (told apart by the version tag); anything else raises ProtocolError."""
+    if len(data) >= 2 and 0x90 <= data[0] <= 0x9F and data[1] == DELTA_FORMAT:
+        return decode_theta_stream(data)
+    return decode_replay_stream(data)
+
+
 class WorkerTransport:
     def __init__(self, session: zenoh.Session) -> None:
         self.session = session
         self._lock = threading.Lock()
         self._theta_queue: deque[bytes] = deque(maxlen=THETA_QUEUE)
-        self.follower = ThetaFollower()
+        self.follower: ThetaFollower | ReplayFollower = ThetaFollower()
+        self._replay_context: tuple[NoiseTable, int] | None = None  # (noise, window)
+        self.replay_unready = 0  # replays that came before the run's noise table was known
         self._taken: tuple[int, int] | None = None  # (incarnation, update) last handed out
         self._keyframe_asked = -1e9
         self._keyframe_pending = False  # a query is out and has not finished
@@ -95,6 +113,43 @@ class WorkerTransport:
                 return cfg
         return None
 
+    def set_replay_context(self, noise: NoiseTable, window: int) -> None:
+        """What following exact replays takes (--theta-delta replay): the run's noise table and
+        the θs to keep (the learner's max_staleness + 1). Until it is set, a replay state only
+        brings its θ and replays wait for the next state."""
+        if self._replay_context != (noise, window):
+            self._replay_context = (noise, window)
+            if isinstance(self.follower, ReplayFollower):
+                self._switch(ReplayFollower(noise, window))
+
+    def _switch(self, follower: ThetaFollower | ReplayFollower) -> None:
+        """Follow θ with another kind of follower, starting from the θ held (as a keyframe)."""
+        current = self.follower.current
+        self.follower = follower
+        if current is not None:
+            follower.feed(current)
+
+    @property
+    def theta_wanted(self) -> bool:
+        """The follower needs the learner's latest θ: a keyframe, or under replay a state."""
+        f = self.follower
+        return f.state_wanted if isinstance(f, ReplayFollower) else f.keyframe_wanted
+
+    def _feed(self, msg: ThetaMessage | ThetaDelta | ReplayDelta | ReplayState) -> Outcome | None:
+        """Give ``msg`` to the follower its kind needs, switching kinds when the learner's θ
+        stream does; None when it cannot be used yet (a replay before the noise table)."""
+        if isinstance(msg, (ReplayDelta, ReplayState)):
+            if self._replay_context is None:
+                if isinstance(msg, ReplayState):  # its θ is verified: evaluate it meanwhile
+                    return self.follower.feed(msg.message)
+                self.replay_unready += 1
+                return None
+            if not isinstance(self.follower, ReplayFollower):
+                self._switch(ReplayFollower(*self._replay_context))
+        elif isinstance(msg, ThetaDelta) and isinstance(self.follower, ReplayFollower):
+            self._switch(ThetaFollower())
+        return self.follower.feed(msg)
+
     def fetch_theta(self, keys: Keys, timeout: float = 2.0) -> ThetaMessage | None:
         """Ask for the learner's keyframe and wait for it: the newest verified θ once one came,
         None if no learner answered."""
@@ -104,12 +159,14 @@ class WorkerTransport:
             if reply.ok is None:
                 continue
             try:
-                msg = decode_theta(reply.ok.payload.to_bytes())
+                msg = decode_replay_stream(reply.ok.payload.to_bytes())  # a keyframe or a state
+                if isinstance(msg, ReplayDelta):
+                    raise ProtocolError("a replay is not an answer to a θ query")
             except ProtocolError as exc:
                 self.bad_theta += 1
                 log.warning("ignoring a malformed θ reply: %s", exc)
                 continue
-            self.follower.feed(msg)
+            self._feed(msg)
             answered = True
         self._keyframe_asked = time.monotonic()
         if not answered:
@@ -167,7 +224,7 @@ class WorkerTransport:
         last has finished (at least KEYFRAME_MIN_GAP_S later)."""
         if self._theta_queue:
             self._take_queued()
-        if self.follower.keyframe_wanted and self.keys is not None:
+        if self.theta_wanted and self.keys is not None:
             now = time.monotonic()
             due = not self._keyframe_pending or now - self._keyframe_asked >= 2 * KEYFRAME_RETRY_S
             if due and now - self._keyframe_asked >= KEYFRAME_MIN_GAP_S:
@@ -185,15 +242,16 @@ class WorkerTransport:
         while q:
             payload = q.popleft()
             try:
-                msg = decode_theta_stream(payload)
+                msg = decode_theta_message(payload)
             except ProtocolError as exc:
                 self.bad_theta += 1
                 log.warning("ignoring a malformed θ: %s", exc)
                 continue
-            if self.follower.feed(msg) is Outcome.MISMATCH:
+            if self._feed(msg) is Outcome.MISMATCH:
                 log.warning(
-                    "θ delta to update %d does not reconstruct the learner's θ (digest): "
+                    "θ %s to update %d does not reconstruct the learner's θ (digest): "
                     "asking for a keyframe, evaluating update %d meanwhile",
+                    "replay" if isinstance(msg, ReplayDelta) else "delta",
                     msg.update,
                     self.follower.current.update if self.follower.current else -1,
                 )

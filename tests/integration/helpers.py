@@ -17,11 +17,25 @@ import zenoh
 
 from dfd.learner.options import LearnerOptions
 from dfd.learner.service import serve
+from dfd.protocol.codec import ThetaMessage
 from dfd.protocol.keys import Keys, parse_results_key_worker
+from dfd.protocol.noise import NoiseTable
 from dfd.protocol.runconfig import decode_run_config
 from dfd.protocol.zenoh_config import build_config
 from dfd.worker.options import WorkerOptions
 from dfd.worker.service import run_worker
+from dfd.worker.transport import open_worker_transport
+
+DELTA_TRAIN = {
+    "policy": "linear",
+    "sigma": 0.1,
+    "batch_size": 20,
+    "eval_every": 2,
+    "eval_episodes": 4,
+    "seed": 3,
+    "keyframe_every": 500,  # deltas between keyframes (the default sends every θ in full)
+}
+"""A small run that sends θ as deltas between keyframes (the default sends every θ in full)."""
 
 SMALL_NOISE = 2**22  # 16 MiB: plenty of distinct offsets for d of a few thousand
 
@@ -295,3 +309,48 @@ def _open(config: zenoh.Config, timeout: float) -> zenoh.Session:
             if time.monotonic() > deadline:
                 raise
             time.sleep(0.2)
+
+
+class Probe:
+    """The worker's θ intake (`WorkerTransport.take_theta`, as the worker loop calls it) on a
+    session of its own, recording every θ it hands out. With ``replay`` it is set up to follow
+    replays as a worker is once it has the run's config: the noise table and the window."""
+
+    def __init__(self, port: int, keys: Keys, replay: bool = False) -> None:
+        self._cm = open_worker_transport(
+            mode="client", connect=(f"tcp/127.0.0.1:{port}",), config_file=None, wait_s=60.0
+        )
+        self.transport = self._cm.__enter__()
+        if replay:
+            cfg = self.transport.fetch_config(keys, timeout=10.0)
+            assert cfg is not None
+            self.transport.set_replay_context(
+                NoiseTable.shared(cfg.noise_seed, cfg.noise_size), cfg.max_staleness + 1
+            )
+        self.transport.attach(keys, "probe")
+        self.seen: list[ThetaMessage] = []
+        self.error: BaseException | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                msg = self.transport.take_theta()
+                if msg is not None:
+                    self.seen.append(msg)
+                self._stop.wait(0.005)
+        except BaseException as exc:  # surfaced by close()
+            self.error = exc
+
+    @property
+    def current(self) -> ThetaMessage | None:
+        return self.seen[-1] if self.seen else None
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(10)
+        self._cm.__exit__(None, None, None)
+        if self.error is not None:
+            raise self.error

@@ -25,9 +25,10 @@ from dfd.protocol.codec import ThetaMessage, encode_theta
 from dfd.protocol.delta import ThetaDelta, ThetaFollower, decode_theta_stream
 from dfd.protocol.keys import Keys
 from dfd.protocol.zenoh_config import build_config
-from dfd.worker.transport import open_worker_transport
 from tests.integration.helpers import (
+    DELTA_TRAIN,
     LearnerThread,
+    Probe,
     WorkerThread,
     free_port,
     learner_options,
@@ -37,52 +38,7 @@ from tests.integration.helpers import (
     worker_options,
 )
 
-TRAIN = {
-    "policy": "linear",
-    "sigma": 0.1,
-    "batch_size": 20,
-    "eval_every": 2,
-    "eval_episodes": 4,
-    "seed": 3,
-    "keyframe_every": 500,  # deltas between keyframes (the default sends every θ in full)
-}
-
-
-class Probe:
-    """The worker's θ intake on a session of its own, polled like the worker loop polls it."""
-
-    def __init__(self, port: int, keys: Keys) -> None:
-        self._cm = open_worker_transport(
-            mode="client", connect=(f"tcp/127.0.0.1:{port}",), config_file=None, wait_s=60.0
-        )
-        self.transport = self._cm.__enter__()
-        self.transport.attach(keys, "probe")
-        self.seen: list[ThetaMessage] = []
-        self.error: BaseException | None = None
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        try:
-            while not self._stop.is_set():
-                msg = self.transport.take_theta()
-                if msg is not None:
-                    self.seen.append(msg)
-                self._stop.wait(0.005)
-        except BaseException as exc:  # surfaced by close()
-            self.error = exc
-
-    @property
-    def current(self) -> ThetaMessage | None:
-        return self.seen[-1] if self.seen else None
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(10)
-        self._cm.__exit__(None, None, None)
-        if self.error is not None:
-            raise self.error
+TRAIN = DELTA_TRAIN
 
 
 class LossyRelay:

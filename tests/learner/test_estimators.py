@@ -759,3 +759,48 @@ def test_running_reference_is_one_baseline_for_every_cohort(noise: NoiseTable) -
     assert np.all(low.weights_n > 0) and np.all(high.weights_n < 0)
     with pytest.raises(ValueError, match="history"):
         run("dfd", results, thetas, noise, reference="running", history=(float("nan"), 3))
+
+
+@pytest.mark.parametrize(
+    ("method", "kw"),
+    [
+        ("dfd", {}),
+        ("dfd", {"reference": "cohort"}),
+        ("dfd", {"direction": "epsilon"}),
+        ("fd", {}),
+        ("es", {}),
+    ],
+)
+def test_the_linear_form_is_the_gradient(noise: NoiseTable, method: str, kw: dict) -> None:
+    """Every estimate is (Σ_i c_i ε_i − Σ_k b_k ν_k) / divisor, the form a replay carries:
+    recomputed from `linear_form` in float64 it is `grad` to float32 rounding of the passes."""
+    d = 24
+    rng = np.random.default_rng(11)
+    window = ThetaWindow(8)
+    thetas = {}
+    for u in range(4):
+        thetas[u] = rng.normal(size=d).astype(np.float32)
+        window.push(u, thetas[u])
+    results = []
+    for _ in range(30):
+        u_i = int(rng.integers(0, 4)) if method == "dfd" else 3
+        off = noise.sample_offset(rng, d)
+        seed = off if rng.random() < 0.5 else ~off
+        results.append(Result(float(rng.normal()), seed, 10 + int(rng.integers(0, 5)), u_i))
+    est = estimate(
+        method, results, theta_u=thetas[3], update=3, window=window, noise=noise, sigma=0.05, **kw
+    )
+    offsets, coefs, groups, group_coefs, divisor = est.linear_form(0.05)
+    assert offsets.shape == coefs.shape == (est.used,)
+    assert list(groups) == sorted(set(groups)) and all(u < 3 for u in groups)
+    if method != "dfd" or kw.get("direction") == "epsilon":
+        assert groups.size == 0
+    else:
+        assert groups.size > 0
+    g = np.zeros(d)
+    for o, c in zip(offsets.tolist(), coefs.tolist(), strict=True):
+        g += c * noise.get(o, d).astype(np.float64)
+    for u_k, b in zip(groups.tolist(), group_coefs.tolist(), strict=True):
+        g -= b * (thetas[3].astype(np.float64) - thetas[u_k].astype(np.float64))
+    g /= divisor
+    assert np.allclose(g, est.grad, rtol=1e-5, atol=1e-6 * np.abs(est.grad).max())
