@@ -107,6 +107,10 @@ CONFIG = "config.toml"
 CHECKPOINT_MIN_INTERVAL_S = 2.0
 """A checkpoint (an fsync of the whole state) at most this often, however fast updates come."""
 THETA_REPEAT_S = 2.0
+"""With no update for this long, θ_u's keyframe is broadcast again. A worker that was not connected
+when θ_u went out (it reconnected to a restarted learner, or its link was down) would otherwise
+keep working for a θ no learner uses, and a learner waiting for results of θ_u would wait forever.
+θ traffic stays at most what one keyframe per THETA_REPEAT_S would cost."""
 LEARNER_STATUS_EVERY_S = 1.0
 """The figures the ``learner_status`` queryable answers with are refreshed this often."""
 STATUS_FRESH_S = 10.0
@@ -122,10 +126,11 @@ _STALE = VERDICTS.index(Verdict.STALE_DROPPED)
 _EVALUATION = VERDICTS.index(Verdict.EVALUATION)
 MAX_TRACKED_WORKERS = 10_000
 """Workers whose last status is kept; statuses from more are dropped (``status_overflow``)."""
-"""With no update for this long, θ_u's keyframe is broadcast again. A worker that was not connected
-when θ_u went out (it reconnected to a restarted learner, or its link was down) would otherwise
-keep working for a θ no learner uses, and a learner waiting for results of θ_u would wait forever.
-θ traffic stays at most what one keyframe per THETA_REPEAT_S would cost."""
+STATE_WINDOW_UPDATES = 100
+STATE_WINDOW_MARGIN = 2
+"""A replay state carries the θs of the last (the largest staleness of a result in the last
+STATE_WINDOW_UPDATES updates + STATE_WINDOW_MARGIN) updates, not the whole --max-staleness window:
+on Hopper-v5 at 2 × 4 envs that is ~5 θs instead of 50, a state of ~10 raw θs instead of 55."""
 
 
 class _RateLimitedLog:
@@ -203,6 +208,9 @@ class Learner:
         # (sum, count) of the shifted rewards of the last batches, for --reference running;
         # not checkpointed: a resumed run rebuilds it over its first RUNNING_BATCHES − 1 updates
         self._running: deque[tuple[float, int]] = deque(maxlen=RUNNING_BATCHES - 1)
+        # The staleness of the oldest result in each of the last updates: how far back in the θ
+        # window the next replays are likely to reach (a replay state carries that much).
+        self._stalest: deque[int] = deque(maxlen=STATE_WINDOW_UPDATES)
         self.obs_stat = RunningStat(self.spec.obs_dim)
         self.obs_snapshot = (
             np.zeros(self.spec.obs_dim, np.float32),
@@ -624,6 +632,7 @@ class Learner:
             ),
         )
         self._running.append((est.reward_mean * est.used, est.used))
+        self._stalest.append(est.max_staleness)
         # Before θ_{u+1} enters the window, which evicts the θ of results max_staleness old.
         diagnostics = batch_diagnostics(batch, est, self.window, self.update, self.opts.sigma)
         if self.replaying:  # exact: workers recompute this θ, so it is the optimizer's
@@ -719,11 +728,15 @@ class Learner:
 
     def replay_state(self, keyframe: ThetaMessage) -> Callable[[], bytes]:
         """What the latest-θ query answers under replay, encoded only when asked: θ_u with the
-        optimizer's moments and the older θs later replays may reference. It holds references
-        to this update's arrays, which later updates replace but never modify."""
+        optimizer's moments and the older θs later replays are likely to reference: as far back
+        as the stalest result of the last STATE_WINDOW_UPDATES updates, plus STATE_WINDOW_MARGIN
+        (a replay that reaches further makes the follower fetch a state again, which then
+        reaches that far). It holds references to this update's arrays, which later updates
+        replace but never modify."""
         opt = self.optimizer
         moments = (opt.m, opt.v) if isinstance(opt, Adam) else (None, None)
-        window = [(u, th) for u, th in self.window if u < self.update]
+        depth = min(self.opts.max_staleness, max(self._stalest, default=0) + STATE_WINDOW_MARGIN)
+        window = [(u, th) for u, th in self.window if self.update - depth <= u < self.update]
         name = "adam" if isinstance(opt, Adam) else "sgd"
         t = opt.t
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from dfd.learner.options import LearnerOptions, OptionError
-from dfd.learner.service import Learner
+from dfd.learner.service import STATE_WINDOW_MARGIN, Learner
 from dfd.learner.state import load_state, save_state
 from dfd.protocol.codec import ThetaMessage
 from dfd.protocol.delta import Outcome
@@ -38,9 +38,9 @@ def _opts(tmp_path, **kw) -> LearnerOptions:
     return LearnerOptions(**{**base, **kw}).validate()
 
 
-def _feed(learner: Learner, rng: np.random.Generator) -> None:
-    """A batch of N results, dfd's mixed with results of θs up to 3 updates old; es and ars
-    get antithetic pairs of θ_u."""
+def _feed(learner: Learner, rng: np.random.Generator, floor: int = 0) -> None:
+    """A batch of N results, dfd's mixed with results of θs up to 3 updates old (none before
+    update `floor`); es and ars get antithetic pairs of θ_u."""
     d = learner.spec.num_params
     method = learner.opts.method
     batch = []
@@ -51,7 +51,7 @@ def _feed(learner: Learner, rng: np.random.Generator) -> None:
                 r = float(rng.normal(50, 20))
                 batch.append(Result(r, signed_seed(off, sign), 50, learner.update))
     else:
-        oldest = max(0, learner.update - 3)
+        oldest = max(floor, learner.update - 3)
         for _ in range(N):
             u = int(rng.integers(oldest, learner.update + 1)) if method == "dfd" else learner.update
             off = learner.noise.sample_offset(rng, d)
@@ -138,7 +138,10 @@ def test_a_late_joiner_starts_from_a_state_and_a_gap_asks_for_one(tmp_path) -> N
         learner.step()
     payloads, query = learner.theta_payloads(1)
     state = _state(query)
-    assert state.update == learner.update and len(state.window) == learner.update  # every older θ
+    # as far back as the stalest result lately (3 updates) plus the margin, not all 50
+    depth = max(e for e in learner._stalest) + STATE_WINDOW_MARGIN
+    assert depth == 3 + STATE_WINDOW_MARGIN
+    assert list(state.window) == list(range(learner.update - depth, learner.update))
     follower = _follower(learner)
     assert follower.feed(decode_replay_stream(payloads[0])) is Outcome.BUFFERED  # no state yet
     assert follower.state_wanted
@@ -178,8 +181,9 @@ def test_a_restored_learner_replays_from_its_checkpointed_moments(tmp_path) -> N
     assert isinstance(decode_replay_stream(payloads[0]), ThetaMessage)  # a new incarnation's θ
     follower = _follower(back)
     assert follower.feed(_state(query)) is Outcome.ADVANCED
+    first = back.update  # this incarnation's results are of its own θs only
     for _ in range(5):
-        _feed(back, rng)
+        _feed(back, rng, floor=first)
         back.step()
         payloads, _ = back.theta_payloads(1)
         assert follower.feed(decode_replay_stream(payloads[0])) is Outcome.ADVANCED
@@ -197,3 +201,36 @@ def test_keyframe_every_1_sends_theta_in_full_whatever_the_delta(tmp_path) -> No
 def test_a_bad_theta_delta_is_refused() -> None:
     with pytest.raises(OptionError, match="--theta-delta must be one of sign, replay"):
         LearnerOptions(theta_delta="xor").validate()
+
+
+def test_a_replay_reaching_past_the_states_window_ends_in_a_new_state(tmp_path) -> None:
+    """The state carries the θs recent batches reached back to; a result staler than that makes
+    the follower miss a θ, ask for a state again, and the next state covers it."""
+    learner = Learner.create(_opts(tmp_path), OBS_DIM, ACT_DIM, MAX_STEPS)
+    rng = np.random.default_rng(6)
+    d = learner.spec.num_params
+    key = Keys("replay").results_for(learner.incarnation, "w0")
+
+    def batch_of(updates: list[int]) -> bytes:
+        return encode_results(
+            [Result(float(rng.normal(50, 20)), learner.noise.sample_offset(rng, d), 30, u)
+             for u in updates]
+        )  # fmt: skip
+
+    for _ in range(12):  # current results only: the state's window is the margin
+        learner.ingest_results(key, batch_of([learner.update] * N))
+        learner.step()
+    _, query = learner.theta_payloads(1)
+    follower = _follower(learner)
+    follower.feed(_state(query))
+    assert len(follower.window) == STATE_WINDOW_MARGIN
+    old = learner.update - STATE_WINDOW_MARGIN - 3  # older than the follower holds
+    learner.ingest_results(key, batch_of([old] * 2 + [learner.update] * (N - 2)))
+    learner.step()
+    payloads, query = learner.theta_payloads(1)
+    assert follower.feed(decode_replay_stream(payloads[0])) is Outcome.BUFFERED
+    assert follower.missing == 1 and follower.state_wanted
+    state = _state(query)
+    assert old in state.window  # the stalest result is now in the recent record
+    assert follower.feed(state) is Outcome.ADVANCED
+    assert follower.current.theta.tobytes() == learner.theta.tobytes()
