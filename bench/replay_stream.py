@@ -104,9 +104,11 @@ def run(name: str, updates: int, keyframe_every: int, run_dir: Path) -> None:
         f"replay state for a joiner {state:,} B ({state / raw:.1f}× raw, window of "
         f"{len(decode_state(query()).window)} θs)"
     )
+    learner_ms = statistics.median(t_learner) * 1e3
+    worker_ms = statistics.median(t_worker) * 1e3
     print(
-        f"  learner update (estimate, replay arithmetic, encode) {statistics.median(t_learner) * 1e3:.2f}"
-        f" ms; worker decode + apply + digest {statistics.median(t_worker) * 1e3:.2f} ms (medians)"
+        f"  learner update (estimate, replay arithmetic, encode) {learner_ms:.2f} ms; worker "
+        f"decode + apply + digest {worker_ms:.2f} ms (medians)"
     )
 
 
