@@ -17,6 +17,7 @@ import zenoh
 
 from dfd.learner.options import LearnerOptions
 from dfd.learner.service import serve
+from dfd.learner.state import load_state
 from dfd.protocol.codec import ThetaMessage
 from dfd.protocol.keys import Keys, parse_results_key_worker
 from dfd.protocol.noise import NoiseTable
@@ -354,3 +355,20 @@ class Probe:
         self._cm.__exit__(None, None, None)
         if self.error is not None:
             raise self.error
+
+
+def final_theta(run_dir) -> tuple[int, bytes]:
+    """(update, θ bytes) of the learner's final checkpoint: the θ it paired results with."""
+    state = load_state(run_dir / "checkpoint.npz")
+    return state.update, state.theta.tobytes()
+
+
+def probe_ends_at(probe: Probe, update: int, theta: bytes, incarnation: int | None = None) -> bool:
+    """Whether the probe's newest θ is that one, byte for byte (and of that incarnation)."""
+    cur = probe.current
+    return (
+        cur is not None
+        and cur.update == update
+        and cur.theta.tobytes() == theta
+        and (incarnation is None or cur.incarnation == incarnation)
+    )

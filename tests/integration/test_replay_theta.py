@@ -14,8 +14,10 @@ from tests.integration.helpers import (
     LearnerThread,
     Probe,
     WorkerThread,
+    final_theta,
     free_port,
     learner_options,
+    probe_ends_at,
     read_metrics,
     read_summary,
     wait_for,
@@ -23,16 +25,6 @@ from tests.integration.helpers import (
 )
 
 TRAIN = {**DELTA_TRAIN, "theta_delta": "replay"}
-
-
-def _final_theta(run_dir) -> tuple[int, int, bytes]:
-    state = load_state(run_dir / "checkpoint.npz")
-    return state.incarnation, state.update, state.theta.tobytes()
-
-
-def _at(probe: Probe, final: tuple[int, int, bytes]) -> bool:
-    cur = probe.current
-    return cur is not None and (cur.incarnation, cur.update, cur.theta.tobytes()) == final
 
 
 def test_replayed_theta_reaches_a_late_joiner_and_survives_a_restart(tmp_path):
@@ -55,8 +47,9 @@ def test_replayed_theta_reaches_a_late_joiner_and_survives_a_restart(tmp_path):
         assert wait_for(lambda: probe.current.update >= joined_at + 5, 120)
         first.stop_event.set()
         assert first.join(60) == 0
-        old = _final_theta(run_dir)
-        assert wait_for(lambda: _at(probe, old), 20)
+        old_update, old_theta = final_theta(run_dir)
+        old_inc = load_state(run_dir / "checkpoint.npz").incarnation
+        assert wait_for(lambda: probe_ends_at(probe, old_update, old_theta, old_inc), 20)
         rows = read_metrics(run_dir)
         staleness = [r["mean_staleness"] for r in rows if r.get("mean_staleness") is not None]
         # the worker evaluated the replayed θs, not only the keyframes every 500 updates
@@ -69,10 +62,12 @@ def test_replayed_theta_reaches_a_late_joiner_and_survives_a_restart(tmp_path):
         ).start()
         worker = WorkerThread(worker_options(port, envs_per_worker=4, seed=3)).start()
         assert second.join(240) == 0
-        new = _final_theta(run_dir)
-        assert new[0] != old[0] and new[1] > old[1]
-        assert wait_for(lambda: _at(probe, new), 20), (
-            f"probe at {probe.current.incarnation, probe.current.update}, learner at {new[:2]}"
+        new_update, new_theta = final_theta(run_dir)
+        new_inc = load_state(run_dir / "checkpoint.npz").incarnation
+        assert new_inc != old_inc and new_update > old_update
+        assert wait_for(lambda: probe_ends_at(probe, new_update, new_theta, new_inc), 20), (
+            f"probe at {probe.current.incarnation, probe.current.update}, learner at "
+            f"{new_inc, new_update}"
         )
     finally:
         worker.stop()
@@ -86,8 +81,8 @@ def test_replayed_theta_reaches_a_late_joiner_and_survives_a_restart(tmp_path):
     assert follower.mismatches == 0 and follower.missing == 0
     assert follower.replays_applied > 5 and follower.states >= 2  # one per incarnation
     seen = [(m.incarnation, m.update) for m in probe.seen]
-    assert seen[0][0] == old[0] and seen[-1][0] == new[0]
-    first_new = [i for i, (inc, _) in enumerate(seen) if inc == new[0]][0]
-    assert all(inc == new[0] for inc, _ in seen[first_new:])
-    updates = [u for inc, u in seen if inc == old[0]]
+    assert seen[0][0] == old_inc and seen[-1][0] == new_inc
+    first_new = [i for i, (inc, _) in enumerate(seen) if inc == new_inc][0]
+    assert all(inc == new_inc for inc, _ in seen[first_new:])
+    updates = [u for inc, u in seen if inc == old_inc]
     assert updates == sorted(set(updates))

@@ -30,8 +30,10 @@ from tests.integration.helpers import (
     LearnerThread,
     Probe,
     WorkerThread,
+    final_theta,
     free_port,
     learner_options,
+    probe_ends_at,
     read_metrics,
     read_summary,
     wait_for,
@@ -120,21 +122,6 @@ class LossyRelay:
         self.session.close()
 
 
-def _final_theta(run_dir) -> tuple[int, bytes]:
-    state = load_state(run_dir / "checkpoint.npz")
-    return state.update, state.theta.tobytes()
-
-
-def _ends_at(probe: Probe, update: int, theta: bytes, incarnation: int | None = None) -> bool:
-    cur = probe.current
-    return (
-        cur is not None
-        and cur.update == update
-        and cur.theta.tobytes() == theta
-        and (incarnation is None or cur.incarnation == incarnation)
-    )
-
-
 def test_lost_corrupted_and_garbled_deltas_end_in_a_verified_theta(tmp_path):
     port, relay_port = free_port(), free_port()
     opts = learner_options(tmp_path, port, total_timesteps=40_000, **TRAIN)
@@ -145,9 +132,9 @@ def test_lost_corrupted_and_garbled_deltas_end_in_a_verified_theta(tmp_path):
     worker = WorkerThread(worker_options(port, envs_per_worker=4, seed=1)).start()
     try:
         assert learner.join(240) == 0
-        update, theta = _final_theta(opts.resolved_run_dir)
+        update, theta = final_theta(opts.resolved_run_dir)
         assert update == read_summary(opts.resolved_run_dir)["updates"] > 24
-        assert wait_for(lambda: _ends_at(probe, update, theta), 20), (
+        assert wait_for(lambda: probe_ends_at(probe, update, theta), 20), (
             f"probe at {probe.current.update if probe.current else None}, learner at {update}"
         )
     finally:
@@ -185,9 +172,9 @@ def test_a_late_joiner_and_a_restarted_learner_end_in_a_verified_theta(tmp_path)
         assert wait_for(lambda: probe.current.update >= joined_at + 3, 120)
         first.stop_event.set()
         assert first.join(60) == 0
-        old_update, old_theta = _final_theta(run_dir)
+        old_update, old_theta = final_theta(run_dir)
         old_incarnation = load_state(run_dir / "checkpoint.npz").incarnation
-        assert wait_for(lambda: _ends_at(probe, old_update, old_theta), 20)
+        assert wait_for(lambda: probe_ends_at(probe, old_update, old_theta), 20)
 
         worker.stop()  # a stopped learner ends the run for its workers; the probe stays
         budget = read_summary(run_dir)["timesteps"] + 5_000
@@ -196,10 +183,10 @@ def test_a_late_joiner_and_a_restarted_learner_end_in_a_verified_theta(tmp_path)
         ).start()
         worker = WorkerThread(worker_options(port, envs_per_worker=4, seed=3)).start()
         assert second.join(240) == 0
-        new_update, new_theta = _final_theta(run_dir)
+        new_update, new_theta = final_theta(run_dir)
         new_incarnation = load_state(run_dir / "checkpoint.npz").incarnation
         assert new_incarnation != old_incarnation and new_update > old_update
-        assert wait_for(lambda: _ends_at(probe, new_update, new_theta, new_incarnation), 20), (
+        assert wait_for(lambda: probe_ends_at(probe, new_update, new_theta, new_incarnation), 20), (
             f"probe at {probe.current.incarnation, probe.current.update}, "
             f"learner at {new_incarnation, new_update}"
         )
