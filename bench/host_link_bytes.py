@@ -7,10 +7,20 @@ carry each θ past the veth (the link then shows a small descriptor per update).
 process of the worker host is counted by the learner, the bytes received on the worker host's
 eth0 (interface counters: everything the learner sends it, with TCP/IP headers) are read over a
 window of updates, and divided by the updates the learner made meanwhile and by a raw float32 θ
-(4·d bytes). Sent bytes (results, statistics, status) are shown beside them.
+(4·d bytes). Beside them, the TCP payload the worker host's connections to the learner received
+(the kernel's socket counters, `ss -ti`: Zenoh's bytes without TCP/IP headers and bare ACKs,
+i.e. θ messages, query replies, declarations and keep-alives), and the bytes sent (results,
+statistics, status).
 
     sudo python bench/host_link_bytes.py                      # P = 1, 2, 8; router and direct
     sudo python bench/host_link_bytes.py --workers 2 --window-s 30 --env Hopper-v5
+    sudo python bench/host_link_bytes.py --host-links router --window-s 60 \
+        --learner-args "--keyframe-every 500 --theta-delta replay"   # θ as exact replays
+
+`--learner-args` is passed to `dfd-learner serve` as is (θ deltas, the batch size, ...). The
+window starts `--warmup-s` after the learner counts every process, so the first keyframe or
+replay state each process fetches falls before it; with deltas, the window's bytes per update
+are then the steady state's plus whatever a process fetched again (a gap, a restart).
 
 The learner runs the env's defaults (the paper's policy and N = 40) with a small noise table
 (`--noise-size`, it does not change θ's size). Needs root (namespaces, mounts).
@@ -21,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import subprocess
 import sys
 import tempfile
@@ -74,7 +85,15 @@ def param_count(env: str) -> int:
 
 
 def measure(
-    procs: int, host_link: str, *, env: str, noise_size: int, window_s: float, work: Path
+    procs: int,
+    host_link: str,
+    *,
+    env: str,
+    noise_size: int,
+    window_s: float,
+    work: Path,
+    learner_args: list[str] = (),
+    warmup_s: float = 3.0,
 ) -> dict:
     """One learner host, one worker host with --workers `procs`; the link's bytes per update."""
     run_dir = work / f"run-{procs}-{host_link}"
@@ -86,7 +105,7 @@ def measure(
                 _cli("dfd.learner", "serve", "--env", env, "--run-id", "bytes",
                      "--run-dir", str(run_dir), "--listen", endpoint,
                      "--noise-size", str(noise_size), "--total-timesteps", "1e12",
-                     "--progress", "log"),
+                     "--progress", "log", *learner_args),
                 stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             )  # fmt: skip
         with (work / f"worker-{procs}-{host_link}.log").open("w") as log:
@@ -105,10 +124,12 @@ def measure(
             timeout=300,
             what=f"the learner to count {procs} workers",
         )
-        time.sleep(3.0)  # past the first θ fetches and the noise table build
+        time.sleep(warmup_s)  # past the first θ fetches and the noise table build
         rows0, (rx0, tx0), t0 = _rows(run_dir), host.link_bytes(), time.monotonic()
+        tcp0 = host.tcp_bytes(PORT)
         time.sleep(window_s)
         rows1, (rx1, tx1), t1 = _rows(run_dir), host.link_bytes(), time.monotonic()
+        tcp1 = host.tcp_bytes(PORT)
         if worker.poll() is not None:
             raise RuntimeError(f"the worker host's dfd-worker exited {worker.returncode}")
     updates = rows1[-1]["update"] - rows0[-1]["update"]
@@ -119,6 +140,9 @@ def measure(
         "updates_per_s": updates / (t1 - t0),
         "rx_per_update": (rx1 - rx0) / max(1, updates),
         "tx_per_update": (tx1 - tx0) / max(1, updates),
+        "payload_per_update": (tcp1[0] - tcp0[0]) / max(1, updates),
+        "segments_per_update": (tcp1[1] - tcp0[1]) / max(1, updates),
+        "data_segments_per_update": (tcp1[2] - tcp0[2]) / max(1, updates),
         "workers": rows1[-1]["workers"],
     }
 
@@ -130,28 +154,41 @@ def main() -> None:
     ap.add_argument("--env", default="Hopper-v5")
     ap.add_argument("--noise-size", type=int, default=2**22)
     ap.add_argument("--window-s", type=float, default=20.0)
+    ap.add_argument("--warmup-s", type=float, default=3.0)
+    ap.add_argument("--learner-args", default="", help="extra `dfd-learner serve` options")
     args = ap.parse_args()
+    learner_args = shlex.split(args.learner_args)
     reason = netns_unavailable_reason()
     if reason is not None:
         sys.exit(f"cannot build network-namespace test hosts: {reason}")
     d = param_count(args.env)
     raw = 4 * d
     print(f"{args.env}: d = {d}, raw float32 θ = {raw} B; load average {os.getloadavg()}")
-    print(f"window {args.window_s:g} s per row; rx = bytes into the worker host, tx = out of it")
+    print(f"learner options: {' '.join(learner_args) or '(defaults)'}")
+    print(
+        f"window {args.window_s:g} s per row after {args.warmup_s:g} s; rx = bytes into the "
+        "worker host's eth0, payload = TCP payload its connections to the learner received, "
+        "tx = out of eth0"
+    )
     print()
-    print("| P | host link | updates | updates/s | θ rx B/update | ÷ raw θ | tx B/update |")
-    print("| ---: | --- | ---: | ---: | ---: | ---: | ---: |")
+    print(
+        "| P | host link | updates | updates/s | rx B/update | ÷ raw θ | payload B/update "
+        "| ÷ raw θ | segments in / update (with data) | tx B/update |"
+    )
+    print("| ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     with tempfile.TemporaryDirectory(prefix="dfd-bytes-") as tmp:
         for p in (int(x) for x in args.workers.split(",")):
             links = ["direct"] if p == 1 else args.host_links.split(",")
             for link in links:
                 r = measure(
                     p, link, env=args.env, noise_size=args.noise_size, window_s=args.window_s,
-                    work=Path(tmp),
+                    work=Path(tmp), learner_args=learner_args, warmup_s=args.warmup_s,
                 )  # fmt: skip
                 print(
                     f"| {p} | {r['host_link']} | {r['updates']} | {r['updates_per_s']:.1f} "
-                    f"| {r['rx_per_update']:,.0f} | {r['rx_per_update'] / raw:.2f} "
+                    f"| {r['rx_per_update']:,.0f} | {r['rx_per_update'] / raw:.3f} "
+                    f"| {r['payload_per_update']:,.0f} | {r['payload_per_update'] / raw:.3f} "
+                    f"| {r['segments_per_update']:.1f} ({r['data_segments_per_update']:.1f}) "
                     f"| {r['tx_per_update']:,.0f} |",
                     flush=True,
                 )

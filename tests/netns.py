@@ -334,6 +334,18 @@ class Host:
         stats = json.loads(out)[0]["stats64"]
         return int(stats["rx"]["bytes"]), int(stats["tx"]["bytes"])
 
+    def tcp_bytes(self, peer_port: int) -> tuple[int, int, int]:
+        """(payload bytes received, segments in, data segments in), summed over this host's
+        established TCP connections to `peer_port`, from the kernel's socket counters (`ss -ti`):
+        what the peers sent, without TCP/IP headers and bare ACKs. A connection closed meanwhile
+        takes its counts with it."""
+        out = self.run(["ss", "-tinH", "state", "established", f"( dport = :{peer_port} )"]).stdout
+        total = [0, 0, 0]
+        for i, key in enumerate(("bytes_received", "segs_in", "data_segs_in")):
+            for m in re.finditer(rf"\b{key}:(\d+)", out):
+                total[i] += int(m.group(1))
+        return total[0], total[1], total[2]
+
     def shape(self, rate: str = "1mbit", delay_ms: float = 0.0) -> None:
         """A thin link both ways: tbf at `rate` (burst 32 kbit, queue up to 400 ms) on the host's
         `eth0` and on its hub port, each with a netem `delay_ms` (one way) below it if non-zero.

@@ -178,7 +178,8 @@ def test_namespaces_of_dead_runs_are_removed(netns_ok: None) -> None:
 
 def test_own_shm_link_bytes_and_shape(lab: NetnsLab, tmp_path) -> None:
     """own_shm: a /dev/shm and host name of the command's own; link_bytes counts what crosses
-    eth0; shape puts a tbf on both ends of the host's link."""
+    eth0; tcp_bytes the payload of a host's connections to a port; shape puts a tbf on both
+    ends of the host's link."""
     import os
 
     from tests.netns import own_shm, tc_unavailable_reason
@@ -201,8 +202,13 @@ def test_own_shm_link_bytes_and_shape(lab: NetnsLab, tmp_path) -> None:
         got = b""
         while len(got) < len(payload):
             got += s.recv(65536)
+        received, segs, data_segs = a.tcp_bytes(PORT)  # the connection is still open
     rx1, tx1 = a.link_bytes()
     assert tx1 - tx0 >= len(payload) and rx1 - rx0 >= len(payload)
+    # the kernel's count of the echo's payload: exactly what came back, no headers
+    assert received == len(payload)
+    assert segs >= data_segs >= 1
+    assert b.tcp_bytes(PORT) == (0, 0, 0)  # b's connection has PORT as its *source* port
     if tc_unavailable_reason("tbf") is None:
         a.shape("1mbit")
         assert "tbf" in a.run(["tc", "qdisc", "show", "dev", "eth0"]).stdout
