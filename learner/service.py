@@ -107,10 +107,14 @@ CONFIG = "config.toml"
 CHECKPOINT_MIN_INTERVAL_S = 2.0
 """A checkpoint (an fsync of the whole state) at most this often, however fast updates come."""
 THETA_REPEAT_S = 2.0
-"""With no update for this long, θ_u's keyframe is broadcast again. A worker that was not connected
-when θ_u went out (it reconnected to a restarted learner, or its link was down) would otherwise
-keep working for a θ no learner uses, and a learner waiting for results of θ_u would wait forever.
-θ traffic stays at most what one keyframe per THETA_REPEAT_S would cost."""
+"""With no update for this long, θ_u goes out again: its keyframe, or under deltas
+(--keyframe-every > 1) the delta or replay that made it, the latest-θ query's answer left as it
+was. A worker that was not connected when θ_u went out (it reconnected to a restarted learner, or
+its link was down) would otherwise keep working for a θ no learner uses, and a learner waiting
+for results of θ_u would wait forever; under deltas a worker one update behind applies the repeat
+and one further behind sees a gap and fetches a keyframe or state, while a slow learner (N = 400
+on a long-episode task takes tens of seconds an update) does not put a keyframe on every link
+every THETA_REPEAT_S. θ traffic stays at most one θ message per THETA_REPEAT_S."""
 LEARNER_STATUS_EVERY_S = 1.0
 """The figures the ``learner_status`` queryable answers with are refreshed this often."""
 STATUS_FRESH_S = 10.0
@@ -1279,6 +1283,7 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
     metrics_path = run_dir / METRICS
     last_ckpt_update, last_ckpt_t = learner.update, time.monotonic()
     last_theta_t = time.monotonic()
+    repeat: tuple[bytes, object] | None = None  # under deltas: θ_u's delta/replay, query answer
     evals: list[tuple[int, float]] = []  # completed since the last update row, oldest first
     rate = UpdateRate()
     last_status_t = -math.inf
@@ -1318,6 +1323,8 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
                     payloads, query = learner.theta_payloads(workers)
                     for payload in payloads:
                         transport.publish_theta(payload, query)
+                    if opts.keyframe_every > 1:
+                        repeat = (payloads[0], query)
                     last_theta_t = time.monotonic()
                 else:
                     learner.theta_skipped += 1
@@ -1336,8 +1343,11 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
             if learner.budget_left <= 0:
                 stop.set("budget")
             elif time.monotonic() - last_theta_t >= THETA_REPEAT_S:
-                keyframe = encode_theta(learner.theta_message(transport.worker_count))
-                transport.publish_theta(keyframe, keyframe)
+                if repeat is not None:
+                    transport.publish_theta(*repeat)
+                else:
+                    keyframe = encode_theta(learner.theta_message(transport.worker_count))
+                    transport.publish_theta(keyframe, keyframe)
                 last_theta_t = time.monotonic()
         if stop.reason != "budget":
             # Stopped from outside: what arrived since the last pass goes into the checkpoint's

@@ -144,3 +144,84 @@ def test_evaluation_cadence_stretches_with_more_workers_than_episodes(
     assert asked == [0, every, 2 * every]
     if workers > 10:  # eval episodes per update stay ≤ --eval-episodes / --eval-every
         assert quota * workers / every <= 10 / 5
+
+
+class KeepingRecorder(Recorder):
+    """A Recorder that also keeps what the latest-θ query would answer with each put."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.queries: list[object] = []
+
+    def publish_theta(self, payload: bytes, keyframe) -> None:
+        super().publish_theta(payload, keyframe)
+        self.queries.append(keyframe)
+
+
+@pytest.mark.parametrize(
+    ("keyframe_every", "theta_delta"), [(1, "sign"), (500, "sign"), (500, "replay")]
+)
+def test_an_idle_learner_repeats_the_message_that_made_theta(
+    tmp_path, monkeypatch, keyframe_every: int, theta_delta: str
+) -> None:
+    """With no update for THETA_REPEAT_S, θ_u goes out again: in full every update, its keyframe;
+    under deltas the delta or replay that made it (a worker one behind applies it, one further
+    behind fetches), never a keyframe that replaces the query's replay state."""
+    import dfd.learner.service as service
+    from dfd.protocol.replay import ReplayDelta, decode_replay_stream
+
+    monkeypatch.setattr(service, "THETA_REPEAT_S", 0.05)
+    opts = LearnerOptions(
+        env="InvertedPendulum-v5",
+        run_id="pub",
+        run_dir=tmp_path,
+        policy="linear",
+        noise_size=2**20,
+        batch_size=N,
+        total_timesteps=10 * N * BATCHES,
+        progress="log",
+        eval_episodes=0,
+        keyframe_every=keyframe_every,
+        theta_delta=theta_delta,
+    ).validate()
+    learner = Learner.create(opts, 4, 1, 50)
+    rec = KeepingRecorder()
+    rng = np.random.default_rng(5)
+    d = learner.spec.num_params
+    rs = [
+        Result(float(rng.normal()), int(rng.integers(0, learner.noise.size - d)), 1, 0)
+        for _ in range(N * BATCHES)
+    ]
+    rec.inbox.put(Message(RESULTS, KEYS.results_for(learner.incarnation, "w0"), encode_results(rs)))
+    stop = _Stop()
+    loop = threading.Thread(
+        target=_loop, args=(learner, rec, tmp_path, stop, (RESULTS, OBS, STATUS))
+    )
+    loop.start()
+    try:
+        deadline = time.monotonic() + 120
+        while loop.is_alive() and learner.update < BATCHES and time.monotonic() < deadline:
+            time.sleep(0.01)
+        made = len(rec.published)  # the pass's θs: no repeat before BATCHES updates were made
+        while loop.is_alive() and len(rec.published) < made + 3 and time.monotonic() < deadline:
+            time.sleep(0.01)
+    finally:
+        stop.set("SIGINT")
+        loop.join(60)
+    assert not loop.is_alive() and learner.update == BATCHES
+    repeats, answers = rec.published[made:], rec.queries[made:]
+    assert len(repeats) >= 3
+    if keyframe_every == 1:
+        for p in repeats:
+            msg = decode_theta(p)
+            assert msg.update == BATCHES and msg.theta.tobytes() == learner.theta.tobytes()
+        return
+    last, last_answer = rec.published[made - 1], rec.queries[made - 1]
+    assert all(p == last for p in repeats)  # the very bytes that made θ_u
+    assert all(a is last_answer for a in answers)  # the query still answers as it did
+    if theta_delta == "replay":
+        msg = decode_replay_stream(last)
+        assert isinstance(msg, ReplayDelta) and msg.base_update == BATCHES - 1
+        assert callable(last_answer)  # the replay state, not a keyframe
+    else:
+        assert decode_delta(last).base_update == BATCHES - 1
