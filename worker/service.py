@@ -147,7 +147,11 @@ def run_worker(
     try:
         with open_worker_transport(**link, stop=stop, wait_s=opts.wait_s) as t:
             keys = _wait_for_run(t, opts, stop)
-            _work(t, keys, opts, stop, worker_id, seed, counters)
+            try:
+                _work(t, keys, opts, stop, worker_id, seed, counters)
+            finally:
+                theta = ", ".join(f"{n} {k}" for k, n in t.theta_counts().items())
+                log.info("worker %s followed θ: %s", worker_id, theta)
     except (TransportStopError, WorkerStopError) as exc:
         if stop.is_set():
             return 0

@@ -26,7 +26,7 @@ import shutil
 import tempfile
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -67,6 +67,25 @@ def decode_theta_message(data: bytes) -> ThetaMessage | ThetaDelta | ReplayDelta
     return decode_replay_stream(data)
 
 
+_FOLLOWER_COUNTS = {
+    "keyframes": "keyframes",
+    "states": "states",
+    "applied": ("deltas_applied", "replays_applied"),
+    "gaps": "gaps",
+    "missing": "missing",
+    "mismatches": "mismatches",
+    "stale": "stale",
+}
+
+
+def _follower_counts(follower: ThetaFollower | ReplayFollower) -> dict[str, int]:
+    out = {}
+    for name, attrs in _FOLLOWER_COUNTS.items():
+        attrs = (attrs,) if isinstance(attrs, str) else attrs
+        out[name] = sum(int(getattr(follower, a, 0)) for a in attrs)
+    return out
+
+
 class WorkerTransport:
     def __init__(self, session: zenoh.Session) -> None:
         self.session = session
@@ -79,6 +98,7 @@ class WorkerTransport:
         self._keyframe_asked = -1e9
         self._keyframe_pending = False  # a query is out and has not finished
         self.keyframe_requests = 0
+        self._follower_counts: Counter[str] = Counter()  # of followers switched away from
         self._ended: set[int] = set()
         self._decls: list = []
         self._pubs: dict[str, zenoh.Publisher] = {}
@@ -122,9 +142,22 @@ class WorkerTransport:
             if isinstance(self.follower, ReplayFollower):
                 self._switch(ReplayFollower(noise, window))
 
+    def theta_counts(self) -> dict[str, int]:
+        """What following θ took so far, over every follower this transport has had: keyframes
+        and replay states adopted (a fetch or a broadcast), deltas and replays applied, gaps,
+        replays that named an older θ not held (missing), digest mismatches, messages not newer
+        than the θ held (stale), malformed ones (bad) and latest-θ queries made."""
+        counts = Counter(self._follower_counts)
+        for name, n in _follower_counts(self.follower).items():
+            counts[name] += n
+        counts["bad"] = self.bad_theta
+        counts["queries"] = self.keyframe_requests
+        return dict(counts)
+
     def _switch(self, follower: ThetaFollower | ReplayFollower) -> None:
         """Follow θ with another kind of follower, starting from the θ held (as a keyframe)."""
         current = self.follower.current
+        self._follower_counts.update(_follower_counts(self.follower))
         self.follower = follower
         if current is not None:
             follower.feed(current)

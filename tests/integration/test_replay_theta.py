@@ -80,6 +80,10 @@ def test_replayed_theta_reaches_a_late_joiner_and_survives_a_restart(tmp_path):
     assert isinstance(follower, ReplayFollower)
     assert follower.mismatches == 0 and follower.missing == 0
     assert follower.replays_applied > 5 and follower.states >= 2  # one per incarnation
+    counts = probe.transport.theta_counts()  # what the worker logs at exit
+    assert counts["applied"] == follower.replays_applied and counts["states"] == follower.states
+    assert counts["mismatches"] == counts["missing"] == counts["bad"] == 0
+    assert counts["queries"] >= counts["states"]  # every state came from a query
     seen = [(m.incarnation, m.update) for m in probe.seen]
     assert seen[0][0] == old_inc and seen[-1][0] == new_inc
     first_new = [i for i, (inc, _) in enumerate(seen) if inc == new_inc][0]
