@@ -32,6 +32,7 @@ import argparse
 import json
 import os
 import shlex
+import signal
 import subprocess
 import sys
 import tempfile
@@ -132,6 +133,12 @@ def measure(
         tcp1 = host.tcp_bytes(PORT)
         if worker.poll() is not None:
             raise RuntimeError(f"the worker host's dfd-worker exited {worker.returncode}")
+        os.killpg(worker.pid, signal.SIGINT)  # its processes log what following θ took
+        try:
+            worker.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            pass  # the lab's close kills it
+    followed = _followed(work / f"worker-{procs}-{host_link}.log")
     updates = rows1[-1]["update"] - rows0[-1]["update"]
     return {
         "procs": procs,
@@ -144,7 +151,21 @@ def measure(
         "segments_per_update": (tcp1[1] - tcp0[1]) / max(1, updates),
         "data_segments_per_update": (tcp1[2] - tcp0[2]) / max(1, updates),
         "workers": rows1[-1]["workers"],
+        "followed": followed,
     }
+
+
+def _followed(log: Path) -> dict[str, int]:
+    """The worker processes' "followed θ" exit lines, summed (the whole run, not the window)."""
+    total: dict[str, int] = {}
+    for line in log.read_text(errors="replace").splitlines():
+        if "followed θ:" not in line:
+            continue
+        for part in line.split("followed θ:", 1)[1].split(","):
+            n, _, name = part.strip().partition(" ")
+            if n.isdigit():
+                total[name] = total.get(name, 0) + int(n)
+    return total
 
 
 def main() -> None:
@@ -192,6 +213,14 @@ def main() -> None:
                     f"| {r['tx_per_update']:,.0f} |",
                     flush=True,
                 )
+                f = r["followed"]
+                if f:
+                    print(
+                        f"<!-- P = {p}, whole run, all processes: "
+                        + ", ".join(f"{n} {k}" for k, n in f.items())
+                        + " -->",
+                        flush=True,
+                    )
     print(f"\nload average after: {os.getloadavg()}")
 
 
