@@ -205,9 +205,13 @@ def _work(
             msg: ThetaMessage | None = t.take_theta()
             if msg is not None:
                 last_theta_t = time.monotonic()
-            elif engine is not None and time.monotonic() - last_theta_t > opts.pause_after_s:
-                # The learner repeats θ every few seconds even without updates: this long a
-                # silence means it is gone or unreachable, and episodes now would reach no one.
+            elif (
+                engine is not None
+                and time.monotonic() - max(last_theta_t, t.last_heard) > opts.pause_after_s
+            ):
+                # The learner repeats θ every few seconds even without updates (a slow learner
+                # takes longer than this an update: its repeats count): this long a silence
+                # means it is gone or unreachable, and episodes now would reach no one.
                 if not paused:
                     paused = True
                     send_pending()

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import secrets
 import shutil
@@ -98,6 +99,7 @@ class WorkerTransport:
         self._keyframe_asked = -1e9
         self._keyframe_pending = False  # a query is out and has not finished
         self.keyframe_requests = 0
+        self.last_heard = -math.inf  # monotonic time of the last valid θ message, new or not
         self._follower_counts: Counter[str] = Counter()  # of followers switched away from
         self._ended: set[int] = set()
         self._decls: list = []
@@ -199,6 +201,7 @@ class WorkerTransport:
                 self.bad_theta += 1
                 log.warning("ignoring a malformed θ reply: %s", exc)
                 continue
+            self.last_heard = time.monotonic()
             self._feed(msg)
             answered = True
         self._keyframe_asked = time.monotonic()
@@ -280,6 +283,7 @@ class WorkerTransport:
                 self.bad_theta += 1
                 log.warning("ignoring a malformed θ: %s", exc)
                 continue
+            self.last_heard = time.monotonic()  # a repeat of the θ held says the learner is up
             if self._feed(msg) is Outcome.MISMATCH:
                 log.warning(
                     "θ %s to update %d does not reconstruct the learner's θ (digest): "

@@ -193,3 +193,46 @@ def test_a_worker_whose_noise_table_differs_refuses_the_run(tmp_path):
     assert "noise table" in log and "is not the learner's" in log, log
     assert good.digest() in log
     assert not read_summary(tmp_path / "run")["results_by_worker"]
+
+
+@pytest.mark.slow
+def test_a_worker_keeps_stepping_for_a_learner_slower_than_its_pause(tmp_path):
+    """A learner that takes longer an update than --pause-after-s (here: a batch it will not fill
+    within the test) still repeats θ every few seconds; those repeats say it is up, so the worker
+    neither pauses nor fetches θ again, and keeps stepping."""
+    port = free_port()
+    learner = subprocess.Popen(
+        cli(
+            "dfd-learner", "serve", "--env", "InvertedPendulum-v5", "--run-dir",
+            str(tmp_path / "run"), "--run-id", "test", "--listen", f"tcp/127.0.0.1:{port}",
+            "--noise-size", "4194304", "--total-timesteps", "5e7", "--policy", "linear",
+            "--batch-size", "1000000", "--keyframe-every", "500", "--theta-delta", "replay",
+            "--progress", "log",
+        ),
+        stdout=(tmp_path / "learner.log").open("w"),
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )  # fmt: skip
+    worker = _worker(tmp_path, port, "--envs-per-worker", "2", "--pause-after-s", "5")
+    wlog = tmp_path / "worker.log"
+    try:
+        assert wait_for(lambda: " on run " in wlog.read_text(), timeout=WAIT_S), wlog.read_text()
+        time.sleep(16.0)  # three pause windows without a new θ; the learner repeats every 2 s
+        worker.send_signal(signal.SIGINT)
+        assert worker.wait(timeout=60) == 0
+    finally:
+        for p in (learner, worker):
+            if p.poll() is None:
+                terminate(p)
+    text = wlog.read_text()
+    assert "pausing until it is back" not in text, text[-3000:]
+    followed = [line for line in text.splitlines() if "followed θ:" in line]
+    assert len(followed) == 1, text[-3000:]
+    counts = {
+        name: int(n)
+        for n, name in (
+            part.strip().split(" ", 1) for part in followed[0].split("followed θ:", 1)[1].split(",")
+        )
+    }
+    assert counts["stale"] >= 3, followed  # the repeats of the θ it held
+    assert counts["queries"] <= 3, followed  # its first fetches only, none for a pause
