@@ -38,14 +38,13 @@ from dfd.protocol.noise import NoiseTable
 from dfd.protocol.normalizer import RunningStat
 from dfd.protocol.policy import PolicySpec
 from dfd.protocol.records import Result, signed_seed
-from dfd.worker.fastenv import VecEnv, clip_into, episodes_end_early, make_vec_env
+from dfd.worker.fastenv import VecEnv, clip_into, make_vec_env
 
 if TYPE_CHECKING:
     from dfd.protocol.codec import ThetaMessage
 
 __all__ = [
     "DEFAULT_ENVS_PER_PROC",
-    "DEFAULT_ENVS_PER_PROC_FIXED_LENGTH",
     "MAX_PENDING_EVALS_PER_ENV",
     "STAT_BLOCK_STEPS",
     "default_envs_per_proc",
@@ -59,28 +58,26 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 DEFAULT_ENVS_PER_PROC = 4
-"""Environments per worker process (the CLI's ``--envs-per-worker``) for envs whose episodes can end
-early. Every env in flight adds to the share of each batch evaluated on an older θ: E envs in flight
-and N results per update make about E/N updates per episode. Those late results are the long
-episodes, which score higher for a reason unrelated to their perturbation (docs/scaling.md), and
-on Hopper-v5 learning per env step was measured best with E/N ≈ 0.2 (2 processes × 4 envs, N = 40:
-median eval over 3 seeds 1610 at 3M timesteps, every seed past 1500) against E/N ≈ 0.8 (2 × 16:
-1026, two seeds of three on the 1000 plateau). Throughput costs 12 % against 16 envs
-(bench/worker_throughput.py, docs/performance.md: 0.797 against 0.905 of raw mj_step on
-Hopper-v5), much less than what each env step gains. More envs per process pay off once the
-learner's N grows with them (--batch-size auto)."""
-
-DEFAULT_ENVS_PER_PROC_FIXED_LENGTH = 32
-"""The default for envs whose episodes always run to the time limit (HalfCheetah-v5): every
-result is then equally stale, about E/N updates, and 32 envs gain ~1.5 % over 16 on
-HalfCheetah-v5, whose cheap simulation makes the per-step numpy work weigh most."""
+"""Environments per worker process (the CLI's ``--envs-per-worker``), for every env. Every env in
+flight adds to the share of each batch evaluated on an older θ: E envs in flight and N results per
+update make about E/N updates per episode. On Hopper-v5, whose late results are the long
+episodes (they score higher for a reason unrelated to their perturbation, docs/scaling.md),
+learning per env step was measured best with E/N ≈ 0.2 (2 processes × 4 envs, N = 40: median
+eval over 3 seeds 1610 at 3M timesteps, every seed past 1500) against E/N ≈ 0.8 (2 × 16: 1026,
+two seeds of three on the 1000 plateau). On HalfCheetah-v5, whose episodes all run to the time
+limit, 2 × 4 (N = 40) against 2 × 32 (N = 80), 3M timesteps, 3 seeds, median of the final-1M
+evaluation: DFD 2343 against 2134, FD 2871 against 1570, ES 2845 against 1614 (FD and ES, which
+drop delayed results, made 62 updates instead of 19), at 37,000 env steps/s against 48,800
+(docs/scaling.md, "Fixed-length episodes"). Throughput costs 12 % against 16 envs on Hopper-v5
+(bench/worker_throughput.py, docs/performance.md: 0.797 against 0.905 of raw mj_step), much less
+than what each env step gains. More envs per process pay off once the learner's N grows with
+them (--batch-size auto)."""
 
 
 def default_envs_per_proc(env_id: str, env_kwargs: dict | None = None) -> int:
-    """The default envs per process for ``env_id``: see :data:`DEFAULT_ENVS_PER_PROC`."""
-    if episodes_end_early(env_id, env_kwargs):
-        return DEFAULT_ENVS_PER_PROC
-    return DEFAULT_ENVS_PER_PROC_FIXED_LENGTH
+    """The default envs per process for ``env_id``: :data:`DEFAULT_ENVS_PER_PROC` for every env
+    (the arguments are there for a rule that would depend on the env)."""
+    return DEFAULT_ENVS_PER_PROC
 
 
 MAX_PENDING_EVALS_PER_ENV = 4

@@ -31,7 +31,7 @@ import mujoco
 import numpy as np
 from gymnasium.wrappers import OrderEnforcing, PassiveEnvChecker, TimeLimit
 
-__all__ = ["VecEnv", "clip_into", "episodes_end_early", "make_vec_env"]
+__all__ = ["VecEnv", "clip_into", "make_vec_env"]
 
 _INTEGRATION = int(mujoco.mjtState.mjSTATE_INTEGRATION)
 _ALL = np.logical_and.reduce  # ndarray.all without its Python-level wrapper
@@ -637,25 +637,6 @@ def _fast_paths() -> dict[type, type[VecEnv]]:
         HalfCheetahEnv: _HalfCheetahVecEnv,
         AntEnv: _AntVecEnv,
     }
-
-
-def episodes_end_early(env_id: str, env_kwargs: dict[str, Any] | None = None) -> bool:
-    """False if every episode of ``gym.make(env_id, **env_kwargs)`` runs to its time limit.
-
-    Known only for the fast-path classes: HalfCheetah-v5 never terminates, Hopper-v5,
-    Walker2d-v5 and Ant-v5 unless ``terminate_when_unhealthy=False``; True for any other env.
-    """
-    env = gym.make(env_id, **dict(env_kwargs or {}))
-    try:
-        u = env.unwrapped
-        cls = _fast_paths().get(type(u))
-        if cls is None:
-            return True
-        if cls is _HalfCheetahVecEnv:
-            return False
-        return bool(u._terminate_when_unhealthy)
-    finally:
-        env.close()
 
 
 def make_vec_env(

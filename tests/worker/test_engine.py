@@ -20,7 +20,6 @@ from dfd.protocol.policy import Policy, PolicySpec, actions, forward
 from dfd.protocol.records import split_seed
 from dfd.worker.engine import (
     DEFAULT_ENVS_PER_PROC,
-    DEFAULT_ENVS_PER_PROC_FIXED_LENGTH,
     MAX_PENDING_EVALS_PER_ENV,
     BatchedPolicy,
     Engine,
@@ -282,14 +281,19 @@ def test_counters_and_timing(noise):
         assert eng.env_steps == 52  # no slot idles: the next episodes started at once
 
 
-def test_default_envs_per_proc_depends_on_whether_episodes_end_early():
-    assert default_envs_per_proc("Hopper-v5") == DEFAULT_ENVS_PER_PROC
-    assert default_envs_per_proc("Ant-v5") == DEFAULT_ENVS_PER_PROC
-    assert default_envs_per_proc("Pendulum-v1") == DEFAULT_ENVS_PER_PROC  # not known: early
-    assert default_envs_per_proc("HalfCheetah-v5") == DEFAULT_ENVS_PER_PROC_FIXED_LENGTH
+def test_default_envs_per_proc_is_the_same_for_fixed_length_episodes():
+    """One rule: HalfCheetah's episodes all run to the time limit, and 4 envs per process still
+    learn better per step than 32 (docs/scaling.md)."""
+    assert DEFAULT_ENVS_PER_PROC == 4
     no_end = {"terminate_when_unhealthy": False}
-    assert default_envs_per_proc("Walker2d-v5", no_end) == DEFAULT_ENVS_PER_PROC_FIXED_LENGTH
-    assert DEFAULT_ENVS_PER_PROC_FIXED_LENGTH >= DEFAULT_ENVS_PER_PROC >= 1
+    for env, kwargs in [
+        ("Hopper-v5", None),
+        ("Ant-v5", None),
+        ("Pendulum-v1", None),
+        ("HalfCheetah-v5", None),
+        ("Walker2d-v5", no_end),
+    ]:
+        assert default_envs_per_proc(env, kwargs) == DEFAULT_ENVS_PER_PROC
 
 
 def test_message_arrays_must_match_the_policy(noise):
