@@ -27,6 +27,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from tests.integration.helpers import SMALL_NOISE, cli, read_metrics, read_summary, wait_for
@@ -42,7 +43,6 @@ from tests.netns import (
 pytestmark = [pytest.mark.netns, pytest.mark.slow]
 
 ENV = "Hopper-v5"
-D = 5318  # Hopper-v5's parameters with the default 64-64 policy
 RUN_ID = "thin"
 PORT = 7447  # inside the lab's own namespaces
 PROXY_PORT = 7448
@@ -81,11 +81,13 @@ def run_thin_link(
     window_s: float = 15.0,
     host_link: str = "router",
     shaped: bool = True,
+    theta_delta: str = "sign",
 ) -> dict:
     """The scenario; returns its figures (checked by the test, printed by bench/thin_link.py).
 
     `host_link` is the thin host's --host-link (direct: each of its processes has its own link);
-    `shaped` False leaves its link as fast as the LAN's (the control for the figures).
+    `shaped` False leaves its link as fast as the LAN's (the control for the figures);
+    `theta_delta` the learner's --theta-delta between keyframes (sign or replay).
     """
     server, lan, thin = lab.add_host("learner"), lab.add_host("lan"), lab.add_host("thin")
     netem = tc_unavailable_reason("netem") is None
@@ -107,7 +109,8 @@ def run_thin_link(
         server,
         cli("dfd-learner", "serve", "--env", ENV, "--run-id", RUN_ID, "--run-dir", str(run_dir),
             "--listen", endpoint, "--noise-size", str(SMALL_NOISE), "--total-timesteps", "1e12",
-            "--progress", "log", "--keyframe-every", str(KEYFRAME_EVERY)),
+            "--progress", "log", "--keyframe-every", str(KEYFRAME_EVERY),
+            "--theta-delta", theta_delta),
         "learner",
     )  # fmt: skip
     thin_connect = endpoint
@@ -123,12 +126,16 @@ def run_thin_link(
     }
     time.sleep(2.0)  # the first θ fetches over the thin link
     rows0, (rx0, _), t0 = _rows(run_dir), thin.link_bytes(), time.monotonic()
+    tcp0 = thin.tcp_bytes(PORT)  # the thin host's connections (or its relay's) to the learner
     time.sleep(window_s)
     rows1, (rx1, _), t1 = _rows(run_dir), thin.link_bytes(), time.monotonic()
+    tcp1 = thin.tcp_bytes(PORT)
     learner.send_signal(signal.SIGINT)
     code = learner.wait(timeout=60)
     worker_codes = {name: p.wait(timeout=120) for name, p in workers.items()}
     summary = read_summary(run_dir)
+    with np.load(run_dir / "checkpoint.npz") as ckpt:
+        raw_theta = 4 * ckpt["theta"].size  # bytes of float32 θ
     updates = rows1[-1]["update"] - rows0[-1]["update"]
     used, stale = summary["results_by_worker"], summary["mean_staleness_by_worker"]
     status = summary["worker_status"]
@@ -140,7 +147,9 @@ def run_thin_link(
         "updates": updates,
         "updates_per_s": updates / (t1 - t0),
         "thin_rx_per_update": (rx1 - rx0) / max(1, updates),
-        "raw_theta": 4 * D,
+        "thin_payload_per_update": (tcp1[0] - tcp0[0]) / max(1, updates),
+        "theta_delta": theta_delta,
+        "raw_theta": raw_theta,
         "summary": summary,
     }
     for host in ("lan", "thin"):
@@ -163,7 +172,9 @@ def report(out: dict) -> str:
         f"mean staleness {out['thin_staleness']:.2f}, {out['thin_results']} results; "
         f"LAN host busy {out['lan_busy']:.3f}, mean staleness {out['lan_staleness']:.2f}, "
         f"{out['lan_results']} results; θ on the thin link {out['thin_rx_per_update']:,.0f} B "
-        f"per update = {out['thin_rx_per_update'] / out['raw_theta']:.2f} × raw θ"
+        f"per update = {out['thin_rx_per_update'] / out['raw_theta']:.2f} × raw θ "
+        f"({out['thin_payload_per_update']:,.0f} B of TCP payload from the learner, "
+        f"{out['thin_payload_per_update'] / out['raw_theta']:.3f} ×; {out['theta_delta']} deltas)"
     )
 
 
