@@ -74,6 +74,7 @@ from dfd.learner.optim import Adam, make_optimizer
 from dfd.learner.options import LearnerOptions
 from dfd.learner.progress import UpdateRate
 from dfd.learner.state import LearnerState, StateError, load_state, restore_rng, save_state
+from dfd.protocol.beat import ThetaBeat, encode_beat
 from dfd.protocol.codec import ThetaMessage, encode_theta
 from dfd.protocol.delta import DEFAULT_CHUNK, ThetaDelta, apply_delta, encode_delta, quantize_delta
 from dfd.protocol.errors import ProtocolError
@@ -107,14 +108,15 @@ CONFIG = "config.toml"
 CHECKPOINT_MIN_INTERVAL_S = 2.0
 """A checkpoint (an fsync of the whole state) at most this often, however fast updates come."""
 THETA_REPEAT_S = 2.0
-"""With no update for this long, θ_u goes out again: its keyframe, or under deltas
-(--keyframe-every > 1) the delta or replay that made it, the latest-θ query's answer left as it
-was. A worker that was not connected when θ_u went out (it reconnected to a restarted learner, or
-its link was down) would otherwise keep working for a θ no learner uses, and a learner waiting
-for results of θ_u would wait forever; under deltas a worker one update behind applies the repeat
-and one further behind sees a gap and fetches a keyframe or state, while a slow learner (N = 400
-on a long-episode task takes tens of seconds an update) does not put a keyframe on every link
-every THETA_REPEAT_S. θ traffic stays at most one θ message per THETA_REPEAT_S."""
+"""With no update for this long, θ_u goes out again: its keyframe when every θ travels in full,
+under deltas (--keyframe-every > 1) a beat (dfd.protocol.beat: incarnation, update and digest,
+~25 bytes), the latest-θ query's answer left as it was. A worker that was not connected when θ_u
+went out (it reconnected to a restarted learner, or its link was down) would otherwise keep
+working for a θ no learner uses, and a learner waiting for results of θ_u would wait forever; a
+worker that does not hold θ_u fetches it when the beat names it, and for every worker a repeat is
+a sign of life (--pause-after-s). A slow learner (N = 400 on a long-episode task takes tens of
+seconds an update) so sends ~25 bytes per THETA_REPEAT_S between updates under deltas, not a
+7.5 KB replay or a 43 KB keyframe."""
 LEARNER_STATUS_EVERY_S = 1.0
 """The figures the ``learner_status`` queryable answers with are refreshed this often."""
 STATUS_FRESH_S = 10.0
@@ -758,6 +760,10 @@ class Learner:
 
         return encode
 
+    def beat(self) -> bytes:
+        """θ_u's beat: "θ_u (this incarnation, this digest) is the newest"."""
+        return encode_beat(ThetaBeat(self.incarnation, self.update, self._theta_msg(0).digest))
+
     def theta_payloads(self, workers: int) -> tuple[list[bytes], ThetaMessage | bytes | Callable]:
         """(what to publish for θ_u, in order; what the latest-θ query answers). Under replay:
         the replay that made θ_u, then, every --keyframe-every updates, θ_u's keyframe too (a
@@ -1283,7 +1289,7 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
     metrics_path = run_dir / METRICS
     last_ckpt_update, last_ckpt_t = learner.update, time.monotonic()
     last_theta_t = time.monotonic()
-    repeat: tuple[bytes, object] | None = None  # under deltas: θ_u's delta/replay, query answer
+    repeat_query: object | None = None  # under deltas: what the latest-θ query answers for θ_u
     evals: list[tuple[int, float]] = []  # completed since the last update row, oldest first
     rate = UpdateRate()
     last_status_t = -math.inf
@@ -1324,7 +1330,7 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
                     for payload in payloads:
                         transport.publish_theta(payload, query)
                     if opts.keyframe_every > 1:
-                        repeat = (payloads[0], query)
+                        repeat_query = query
                     last_theta_t = time.monotonic()
                 else:
                     learner.theta_skipped += 1
@@ -1343,8 +1349,8 @@ def _loop(learner: Learner, transport, run_dir: Path, stop: _Stop, kinds) -> Non
             if learner.budget_left <= 0:
                 stop.set("budget")
             elif time.monotonic() - last_theta_t >= THETA_REPEAT_S:
-                if repeat is not None:
-                    transport.publish_theta(*repeat)
+                if repeat_query is not None:
+                    transport.publish_theta(learner.beat(), repeat_query)
                 else:
                     keyframe = encode_theta(learner.theta_message(transport.worker_count))
                     transport.publish_theta(keyframe, keyframe)

@@ -2,9 +2,10 @@
 
 Result records (:mod:`.records`), the shared noise table (:mod:`.noise`), the θ broadcast
 (:mod:`.codec`; between keyframes sign deltas, :mod:`.delta`, or exact replays of each update,
-:mod:`.replay`), the policy's parameter layout and forward pass (:mod:`.policy`), observation
-statistics (:mod:`.normalizer`), the run config (:mod:`.runconfig`) and every Zenoh key
-(:mod:`.keys`). Every decoder raises :class:`ProtocolError` and nothing else on bad input.
+:mod:`.replay`; beats between updates, :mod:`.beat`), the policy's parameter layout and forward
+pass (:mod:`.policy`), observation statistics (:mod:`.normalizer`), the run config
+(:mod:`.runconfig`) and every Zenoh key (:mod:`.keys`). Every decoder raises
+:class:`ProtocolError` and nothing else on bad input.
 """
 
 from dfd.protocol.codec import (

@@ -35,6 +35,7 @@ from pathlib import Path
 
 import zenoh
 
+from dfd.protocol.beat import ThetaBeat, decode_beat, is_beat
 from dfd.protocol.codec import ThetaMessage
 from dfd.protocol.delta import (
     DELTA_FORMAT,
@@ -60,9 +61,13 @@ KEYFRAME_MIN_GAP_S = 0.1
 """Keyframe queries start at most this often, whatever the learner answers."""
 
 
-def decode_theta_message(data: bytes) -> ThetaMessage | ThetaDelta | ReplayDelta | ReplayState:
-    """Whatever the learner's θ key or query carries: a keyframe, a sign delta, a replay or a
-    replay state (told apart by the version tag); anything else raises ProtocolError."""
+def decode_theta_message(
+    data: bytes,
+) -> ThetaMessage | ThetaDelta | ReplayDelta | ReplayState | ThetaBeat:
+    """Whatever the learner's θ key or query carries: a keyframe, a sign delta, a replay, a
+    replay state or a beat (told apart by the version tag); anything else raises ProtocolError."""
+    if is_beat(data):
+        return decode_beat(data)
     if len(data) >= 2 and 0x90 <= data[0] <= 0x9F and data[1] == DELTA_FORMAT:
         return decode_theta_stream(data)
     return decode_replay_stream(data)
@@ -100,6 +105,8 @@ class WorkerTransport:
         self._keyframe_pending = False  # a query is out and has not finished
         self.keyframe_requests = 0
         self.last_heard = -math.inf  # monotonic time of the last valid θ message, new or not
+        self.beats = 0
+        self.behind = 0  # beats that named a θ this worker does not hold (it then fetches)
         self._follower_counts: Counter[str] = Counter()  # of followers switched away from
         self._ended: set[int] = set()
         self._decls: list = []
@@ -153,6 +160,8 @@ class WorkerTransport:
         for name, n in _follower_counts(self.follower).items():
             counts[name] += n
         counts["bad"] = self.bad_theta
+        counts["beats"] = self.beats
+        counts["behind"] = self.behind
         counts["queries"] = self.keyframe_requests
         return dict(counts)
 
@@ -284,6 +293,9 @@ class WorkerTransport:
                 log.warning("ignoring a malformed θ: %s", exc)
                 continue
             self.last_heard = time.monotonic()  # a repeat of the θ held says the learner is up
+            if isinstance(msg, ThetaBeat):
+                self._on_beat(msg)
+                continue
             if self._feed(msg) is Outcome.MISMATCH:
                 log.warning(
                     "θ %s to update %d does not reconstruct the learner's θ (digest): "
@@ -292,6 +304,23 @@ class WorkerTransport:
                     msg.update,
                     self.follower.current.update if self.follower.current else -1,
                 )
+
+    def _on_beat(self, beat: ThetaBeat) -> None:
+        """A beat naming a θ newer than the one held, another incarnation's, or update u with
+        another digest: ask for the learner's latest θ (a keyframe or replay state)."""
+        self.beats += 1
+        cur = self.follower.current
+        if cur is not None and cur.incarnation == beat.incarnation:
+            if cur.update > beat.update or (
+                cur.update == beat.update and cur.digest == beat.digest
+            ):
+                return  # held already (or the beat is older than what came since)
+        self.behind += 1
+        f = self.follower
+        if isinstance(f, ReplayFollower):
+            f.state_wanted = True
+        else:
+            f.keyframe_wanted = True
 
     def _hand_out(self, always: bool = False) -> ThetaMessage | None:
         cur = self.follower.current

@@ -234,5 +234,7 @@ def test_a_worker_keeps_stepping_for_a_learner_slower_than_its_pause(tmp_path):
             part.strip().split(" ", 1) for part in followed[0].split("followed θ:", 1)[1].split(",")
         )
     }
-    assert counts["stale"] >= 3, followed  # the repeats of the θ it held
+    # the learner's repeats of the θ it held: keyframes before the first update
+    assert counts["stale"] + counts["beats"] >= 3, followed
+    assert counts["behind"] == 0, followed
     assert counts["queries"] <= 3, followed  # its first fetches only, none for a pause

@@ -161,13 +161,14 @@ class KeepingRecorder(Recorder):
 @pytest.mark.parametrize(
     ("keyframe_every", "theta_delta"), [(1, "sign"), (500, "sign"), (500, "replay")]
 )
-def test_an_idle_learner_repeats_the_message_that_made_theta(
+def test_an_idle_learner_repeats_theta_or_beats(
     tmp_path, monkeypatch, keyframe_every: int, theta_delta: str
 ) -> None:
     """With no update for THETA_REPEAT_S, θ_u goes out again: in full every update, its keyframe;
-    under deltas the delta or replay that made it (a worker one behind applies it, one further
-    behind fetches), never a keyframe that replaces the query's replay state."""
+    under deltas a beat naming θ_u (incarnation, update, digest), never a keyframe that would
+    replace the query's replay state, nor the delta or replay again."""
     import dfd.learner.service as service
+    from dfd.protocol.beat import decode_beat
     from dfd.protocol.replay import ReplayDelta, decode_replay_stream
 
     monkeypatch.setattr(service, "THETA_REPEAT_S", 0.05)
@@ -217,7 +218,15 @@ def test_an_idle_learner_repeats_the_message_that_made_theta(
             assert msg.update == BATCHES and msg.theta.tobytes() == learner.theta.tobytes()
         return
     last, last_answer = rec.published[made - 1], rec.queries[made - 1]
-    assert all(p == last for p in repeats)  # the very bytes that made θ_u
+    digest = learner._theta_msg(0).digest
+    for p in repeats:
+        beat = decode_beat(p)
+        assert (beat.incarnation, beat.update, beat.digest) == (
+            learner.incarnation,
+            BATCHES,
+            digest,
+        )
+        assert len(p) < 40
     assert all(a is last_answer for a in answers)  # the query still answers as it did
     if theta_delta == "replay":
         msg = decode_replay_stream(last)
