@@ -59,6 +59,14 @@ KEYFRAME_RETRY_S = 2.0
 """A keyframe query is answered within this long or given up (and asked again if still wanted)."""
 KEYFRAME_MIN_GAP_S = 0.1
 """Keyframe queries start at most this often, whatever the learner answers."""
+QUERY_TIMEOUT_MAX_S = 30.0
+"""A latest-θ query that went unanswered is asked again with twice its timeout, up to this: on a
+thin link a replay state (185 KB on Hopper-v5, 432 KB at Ant's d: 1.5 and 3.5 s at 1 Mbit/s)
+takes longer than KEYFRAME_RETRY_S, and asking again at the same timeout only queues another
+state behind the first, for ever. An answered query brings the timeout back to the start."""
+FETCH_TIMEOUT_MAX_S = 8.0
+"""The same for a blocking fetch (:meth:`WorkerTransport.fetch_theta`, while the worker has no θ
+or has paused), lower so that a stop request waits at most this long."""
 
 
 def decode_theta_message(
@@ -103,6 +111,8 @@ class WorkerTransport:
         self._taken: tuple[int, int] | None = None  # (incarnation, update) last handed out
         self._keyframe_asked = -1e9
         self._keyframe_pending = False  # a query is out and has not finished
+        self._keyframe_replied = False  # the query out has had a reply
+        self.query_timeout = KEYFRAME_RETRY_S  # doubled after each unanswered query
         self.keyframe_requests = 0
         self.last_heard = -math.inf  # monotonic time of the last valid θ message, new or not
         self.beats = 0
@@ -199,6 +209,7 @@ class WorkerTransport:
         None if no learner answered."""
         answered = False
         self.keyframe_requests += 1
+        timeout = max(timeout, min(self.query_timeout, FETCH_TIMEOUT_MAX_S))
         for reply in self.session.get(keys.latest_theta, timeout=timeout):
             if reply.ok is None:
                 continue
@@ -214,6 +225,7 @@ class WorkerTransport:
             self._feed(msg)
             answered = True
         self._keyframe_asked = time.monotonic()
+        self._query_answered(answered, timeout)
         if not answered:
             return None
         self._take_queued()
@@ -241,10 +253,19 @@ class WorkerTransport:
     def _on_keyframe_reply(self, reply: zenoh.Reply) -> None:
         ok = reply.ok
         if ok is not None:
+            self._keyframe_replied = True
             self._theta_queue.append(ok.payload.to_bytes())
 
     def _on_keyframe_done(self) -> None:
+        self._query_answered(self._keyframe_replied, self.query_timeout)
         self._keyframe_pending = False
+
+    def _query_answered(self, answered: bool, timeout: float) -> None:
+        """The next query's timeout: the start again after an answer, else twice this one's."""
+        if answered:
+            self.query_timeout = KEYFRAME_RETRY_S
+        else:
+            self.query_timeout = min(QUERY_TIMEOUT_MAX_S, max(self.query_timeout, 2.0 * timeout))
 
     def _on_control(self, sample: zenoh.Sample) -> None:
         try:
@@ -271,14 +292,16 @@ class WorkerTransport:
             self._take_queued()
         if self.theta_wanted and self.keys is not None:
             now = time.monotonic()
-            due = not self._keyframe_pending or now - self._keyframe_asked >= 2 * KEYFRAME_RETRY_S
+            timeout = self.query_timeout
+            due = not self._keyframe_pending or now - self._keyframe_asked >= 2 * timeout
             if due and now - self._keyframe_asked >= KEYFRAME_MIN_GAP_S:
                 self._keyframe_asked, self._keyframe_pending = now, True
+                self._keyframe_replied = False
                 self.keyframe_requests += 1
                 self.session.get(
                     self.keys.latest_theta,
                     zenoh.handlers.Callback(self._on_keyframe_reply, self._on_keyframe_done),
-                    timeout=KEYFRAME_RETRY_S,
+                    timeout=timeout,
                 )
         return self._hand_out()
 

@@ -84,3 +84,56 @@ def test_a_malformed_beat_is_counted_and_dropped() -> None:
     t._theta_queue.append(encode_beat(ThetaBeat(4, 10, held.digest))[:-1])
     assert t.take_theta() is None and not t.theta_wanted
     assert t.theta_counts()["bad"] == 1 and t.bad_theta == 1
+
+
+class NoReplies:
+    """A session whose latest-θ query ends without a reply (no learner, or a reply that did not
+    make it through a thin link in time); it records each query's timeout."""
+
+    def __init__(self) -> None:
+        self.timeouts: list[float] = []
+        self.reply: list = []
+
+    def get(self, key, handler=None, timeout: float = 0.0):
+        self.timeouts.append(timeout)
+        if handler is not None:  # the background query: its callbacks, at once
+            for r in self.reply:
+                handler_reply, _ = handler
+                handler_reply(r)
+            handler[1]()
+            return None
+        return list(self.reply)
+
+
+def test_an_unanswered_query_is_asked_again_with_twice_the_timeout(monkeypatch) -> None:
+    """A replay state over a thin link can take longer than the first timeout: asking again at
+    the same timeout would queue state behind state for ever, so each unanswered query doubles
+    the next one's timeout (the blocking fetch up to FETCH_TIMEOUT_MAX_S, the background query up
+    to QUERY_TIMEOUT_MAX_S), and an answer brings it back to the start."""
+    from types import SimpleNamespace
+
+    from dfd.protocol.keys import Keys
+    from dfd.worker import transport as tr
+
+    session = NoReplies()
+    t = WorkerTransport(session=session)
+    keys = Keys("run")
+    for _ in range(6):
+        assert t.fetch_theta(keys, timeout=1.0) is None
+    assert session.timeouts == [2.0, 4.0, 8.0, 8.0, 8.0, 8.0]  # capped: a stop waits ≤ 8 s
+    # the background query keeps doubling up to its own cap (callbacks stand for zenoh's)
+    t.keys = keys
+    monkeypatch.setattr(
+        tr.zenoh.handlers, "Callback", lambda on_reply, on_done: (on_reply, on_done)
+    )
+    session.timeouts.clear()
+    for _ in range(4):
+        t._keyframe_asked = -1e9  # due at once
+        t.take_theta()
+    assert session.timeouts == [16.0, 30.0, 30.0, 30.0]
+    # an answer (a keyframe) resets it
+    held = keyframe(4, 10)
+    session.reply = [SimpleNamespace(ok=SimpleNamespace(payload=SimpleNamespace(
+        to_bytes=lambda: encode_theta(held))))]  # fmt: skip
+    assert same(t.fetch_theta(keys, timeout=1.0), held)
+    assert t.query_timeout == tr.KEYFRAME_RETRY_S
