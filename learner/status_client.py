@@ -140,19 +140,33 @@ def _raise_interrupt(signum, frame) -> None:
     raise KeyboardInterrupt  # SIGTERM ends a --watch like Ctrl-C
 
 
+def _stop_on_signals(stop: threading.Event) -> dict:
+    """SIGINT and SIGTERM set `stop` instead of raising where the main thread happens to be: a
+    KeyboardInterrupt between a lock's acquire and its `with` block would leave the lock held,
+    the subscriber's callback waiting on it, and the session's close waiting on the callback."""
+    old = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        old[sig] = signal.signal(sig, lambda s, f: stop.set())
+    return old
+
+
 def run_status(*, opts: StatusOptions) -> int:
     """Show the runs reachable at `opts.connect`; returns the exit code."""
     from rich.console import Console
 
     console = Console()
     where = ",".join(opts.connect)
-    old = None
+    old: dict = {}
+    stop = threading.Event()
     if threading.current_thread() is threading.main_thread():
-        old = signal.signal(signal.SIGTERM, _raise_interrupt)
+        if opts.watch:
+            old = _stop_on_signals(stop)
+        else:
+            old = {signal.SIGTERM: signal.signal(signal.SIGTERM, _raise_interrupt)}
     try:
         with open_status_client(opts) as client:
             if opts.watch:
-                _watch(client, console)
+                _watch(client, console, stop)
                 return 0
             views = _once(client)
             if not views:
@@ -175,8 +189,8 @@ def run_status(*, opts: StatusOptions) -> int:
         )
         return 1
     finally:
-        if old is not None:
-            signal.signal(signal.SIGTERM, old)
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
 
 
 def _once(client: StatusClient) -> list[RunView]:
@@ -200,23 +214,25 @@ def _show(console, views: list[RunView], client: StatusClient) -> None:
         print(render_plain(views, malformed, dropped), flush=True)
 
 
-def _watch(client: StatusClient, console) -> None:
+def _watch(client: StatusClient, console, stop: threading.Event) -> None:
+    """Refresh every --every-s until `stop` (Ctrl-C, SIGTERM) is set."""
     every = client.opts.every_s
     if console.is_terminal:
         from rich.live import Live
         from rich.text import Text
 
         with Live(console=console, auto_refresh=False) as live:
-            while True:
+            while not stop.is_set():
                 views = client.views(*client.ask_learners())
                 malformed, dropped = client.ignored
                 body = render_rich(views, malformed, dropped) if views else Text("no run found")
                 live.update(body, refresh=True)
-                time.sleep(every)
-    while True:
+                stop.wait(every)
+        return
+    while not stop.is_set():
         views = client.views(*client.ask_learners())
         malformed, dropped = client.ignored
         stamp = time.strftime("%H:%M:%S")
         body = render_plain(views, malformed, dropped) if views else "no run found"
         print(f"--- {stamp}\n{body}", flush=True)
-        time.sleep(every)
+        stop.wait(every)
