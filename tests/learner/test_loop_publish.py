@@ -51,9 +51,9 @@ def published_updates(payloads: list[bytes]) -> list[int]:
     return out
 
 
-def run_one_pass(tmp_path, **kw) -> tuple[Learner, Recorder]:
-    """BATCHES complete batches wait in the inbox when the loop starts, so its first pass makes
-    all the updates; the loop is stopped once they are made."""
+def learner_with_batches(tmp_path, rec: Recorder, seed: int, **kw) -> Learner:
+    """A learner (InvertedPendulum, linear policy, N = N) and BATCHES complete batches of valid
+    results waiting in `rec`'s inbox."""
     opts = LearnerOptions(
         env="InvertedPendulum-v5",
         run_id="pub",
@@ -66,15 +66,21 @@ def run_one_pass(tmp_path, **kw) -> tuple[Learner, Recorder]:
         **kw,
     ).validate()
     learner = Learner.create(opts, 4, 1, 50)
-    rec = Recorder()
-    rng = np.random.default_rng(3)
+    rng = np.random.default_rng(seed)
     d = learner.spec.num_params
     rs = [
         Result(float(rng.normal()), int(rng.integers(0, learner.noise.size - d)), 1, 0)
         for _ in range(N * BATCHES)
     ]
-    key = KEYS.results_for(learner.incarnation, "w0")
-    rec.inbox.put(Message(RESULTS, key, encode_results(rs)))
+    rec.inbox.put(Message(RESULTS, KEYS.results_for(learner.incarnation, "w0"), encode_results(rs)))
+    return learner
+
+
+def run_one_pass(tmp_path, **kw) -> tuple[Learner, Recorder]:
+    """BATCHES complete batches wait in the inbox when the loop starts, so its first pass makes
+    all the updates; the loop is stopped once they are made."""
+    rec = Recorder()
+    learner = learner_with_batches(tmp_path, rec, 3, **kw)
     stop = _Stop()
     kinds = (RESULTS, OBS, STATUS)
     loop = threading.Thread(target=_loop, args=(learner, rec, tmp_path, stop, kinds))
@@ -172,28 +178,10 @@ def test_an_idle_learner_repeats_theta_or_beats(
     from dfd.protocol.replay import ReplayDelta, decode_replay_stream
 
     monkeypatch.setattr(service, "THETA_REPEAT_S", 0.05)
-    opts = LearnerOptions(
-        env="InvertedPendulum-v5",
-        run_id="pub",
-        run_dir=tmp_path,
-        policy="linear",
-        noise_size=2**20,
-        batch_size=N,
-        total_timesteps=10 * N * BATCHES,
-        progress="log",
-        eval_episodes=0,
-        keyframe_every=keyframe_every,
-        theta_delta=theta_delta,
-    ).validate()
-    learner = Learner.create(opts, 4, 1, 50)
     rec = KeepingRecorder()
-    rng = np.random.default_rng(5)
-    d = learner.spec.num_params
-    rs = [
-        Result(float(rng.normal()), int(rng.integers(0, learner.noise.size - d)), 1, 0)
-        for _ in range(N * BATCHES)
-    ]
-    rec.inbox.put(Message(RESULTS, KEYS.results_for(learner.incarnation, "w0"), encode_results(rs)))
+    learner = learner_with_batches(
+        tmp_path, rec, 5, eval_episodes=0, keyframe_every=keyframe_every, theta_delta=theta_delta
+    )
     stop = _Stop()
     loop = threading.Thread(
         target=_loop, args=(learner, rec, tmp_path, stop, (RESULTS, OBS, STATUS))
