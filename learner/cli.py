@@ -26,6 +26,7 @@ from dfd.learner.options import (
     parse_count,
     parse_endpoints,
     parse_int_list,
+    parse_lookahead,
     parse_reward_shift,
 )
 
@@ -74,6 +75,7 @@ def serve(
     lr: Annotated[float, _opt("lr")] = _D.lr,
     lr_scale: Annotated[str, _opt("lr_scale")] = _D.lr_scale,
     adam_beta1: Annotated[float, _opt("adam_beta1")] = _D.adam_beta1,
+    lookahead: Annotated[str, _opt("lookahead")] = str(_D.lookahead),
     optimizer: Annotated[str, _opt("optimizer")] = _D.optimizer,
     ars_top_b: Annotated[int, _opt("ars_top_b")] = _D.ars_top_b,
     max_staleness: Annotated[int, _opt("max_staleness")] = _D.max_staleness,
@@ -159,6 +161,7 @@ def simulate(
     lr: Annotated[float, _opt("lr")] = _D.lr,
     lr_scale: Annotated[str, _opt("lr_scale")] = _D.lr_scale,
     adam_beta1: Annotated[float, _opt("adam_beta1")] = _D.adam_beta1,
+    lookahead: Annotated[str, _opt("lookahead")] = str(_D.lookahead),
     optimizer: Annotated[str, _opt("optimizer")] = _D.optimizer,
     ars_top_b: Annotated[int, _opt("ars_top_b")] = _D.ars_top_b,
     max_staleness: Annotated[int, _opt("max_staleness")] = _D.max_staleness,
@@ -509,6 +512,7 @@ def build_options(values: dict[str, Any]) -> LearnerOptions:
         "total_timesteps": parse_count,
         "batch_size": parse_batch_size,
         "reward_shift": parse_reward_shift,
+        "lookahead": parse_lookahead,
         "noise_size": parse_count,
         "hidden": parse_int_list,
         "listen": parse_endpoints,

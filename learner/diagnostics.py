@@ -39,9 +39,15 @@ def _mean(x: np.ndarray) -> float | None:
 
 
 def batch_diagnostics(
-    batch: Sequence[Result], est: Estimate, window: ThetaWindow, update: int, sigma: float
+    batch: Sequence[Result],
+    est: Estimate,
+    window: ThetaWindow,
+    update: int,
+    sigma: float,
+    theta_u: np.ndarray | None = None,
 ) -> dict[str, float | bool | None]:
-    """The diagnostics of one update's batch; `update` is the u the estimate was made at."""
+    """The diagnostics of one update's batch; `update` is the u the estimate was made at and
+    `theta_u` the θ it was made about (default: the window's θ of `update`, as published)."""
     columns = ResultColumns.from_results(batch)  # the batch itself when it is columns
     reward_n = columns.reward_n
     length_n = columns.length_n.astype(np.float64)
@@ -74,10 +80,10 @@ def batch_diagnostics(
     }
     if est.method == "dfd" and est.delayed:
         d = est.grad.shape[0]
-        theta_u = window.get(update).astype(np.float64)
+        ref = (window.get(update) if theta_u is None else theta_u).astype(np.float64)
         norms = {}
         for u_i in np.unique(update - stale_n[~cur]).tolist():
-            norms[u_i] = float(np.linalg.norm(theta_u - window.get(int(u_i))))
+            norms[u_i] = float(np.linalg.norm(ref - window.get(int(u_i))))
         nu_n = np.array([norms[update - s] for s in stale_n[~cur].tolist()])
         out["nu_over_sigma_eps"] = float(nu_n.mean() / (sigma * np.sqrt(d)))
         w_abs = np.abs(est.weights_n)

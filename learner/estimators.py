@@ -227,6 +227,7 @@ def estimate(
     direction: str = "lambda",
     cohort_scale: str = "batch",
     history: tuple[float, int] = (0.0, 0),
+    current_nu: bool = False,
 ) -> Estimate:
     """Estimate ∇R(θ_u) from a batch of results with the given method (one of METHODS).
 
@@ -245,6 +246,9 @@ def estimate(
     or its σε_i alone ("epsilon": ν = θ_u − θ_{u_i} is left out of the step and of ‖λ_i‖²).
 
     `cohort_scale` (one of COHORT_SCALES) is how the cohort reference's centred rewards are scaled.
+
+    `current_nu` (dfd, --lookahead): `theta_u` is not the θ the results of `update` were
+    evaluated on (the window's θ of `update`, published ahead of it), so they carry a ν too.
 
     `history` (the running reference) is (sum, count) of the shifted rewards of the results the
     previous RUNNING_BATCHES − 1 updates used; the baseline is their mean with this batch's.
@@ -408,7 +412,7 @@ def estimate(
     nu_updates: list[int] = []
     nu_coefs: list[float] = []
     for k, u_k in enumerate(group_updates):
-        delayed_nu = u_k != update and direction == "lambda"
+        delayed_nu = (u_k != update or current_nu) and direction == "lambda"
         nu = theta_u64 - _window_theta(window, int(u_k), d) if delayed_nu else None
         nu_sq = float(nu @ nu) if nu is not None else 0.0
         nu32 = nu.astype(np.float32) if nu is not None else None

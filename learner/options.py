@@ -92,6 +92,11 @@ class LearnerOptions:
     adam_beta1: float = 0.9
     """Adam's β1, the decay of its first moment (the paper's 0.9; 0 is RMSProp-like, no momentum).
     Asynchronous updates on stale gradients act like extra momentum, which a smaller β1 offsets."""
+    lookahead: float | str = 0.0
+    """dfd: workers evaluate θ_u + F × (θ_u − θ_{u−1}) (a result is used F updates after its θ,
+    on average), the optimizer's θ_u stays the reference its λ_i are measured from. F: a number
+    ≥ 0 (0: off, the paper's), or auto: the mean staleness of the last updates' results. What is
+    published is what is evaluated and saved."""
     optimizer: str = "auto"
     """Update rule: adam (β 0.9/0.999, ε 1e-8, gradient ascent), sgd, or auto: sgd (ARS's step
     θ += lr × g) for ars, adam otherwise."""
@@ -302,6 +307,25 @@ class LearnerOptions:
         need(
             self.adam_beta1 == 0.9 or self.resolved_optimizer == "adam",
             f"--adam-beta1 is Adam's; the optimizer here is {self.resolved_optimizer}",
+        )
+        need(
+            self.lookahead == "auto"
+            or (
+                isinstance(self.lookahead, (int, float))
+                and not isinstance(self.lookahead, bool)
+                and 0.0 <= self.lookahead < float("inf")
+            ),
+            f"--lookahead must be a number >= 0 or auto, got {self.lookahead!r}",
+        )
+        need(
+            self.lookahead == 0 or self.method == "dfd",
+            f"--lookahead is dfd's (it moves where delayed results are evaluated); "
+            f"--method {self.method} uses no delayed result",
+        )
+        need(
+            self.lookahead == 0 or not (self.keyframe_every > 1 and self.theta_delta == "replay"),
+            "--lookahead cannot travel as --theta-delta replay (workers would have to recompute "
+            "the extrapolation); use --theta-delta sign or full θ",
         )
         need(self.mode in ("peer", "client"), f"--mode must be peer or client, not {self.mode!r}")
         need(self.progress in ("auto", "bar", "log"), "--progress must be auto, bar or log")
@@ -613,6 +637,19 @@ def parse_count(text: str | int) -> int:
 def default_sigma(method: str) -> float:
     """σ when none is given: ARS's ν for ars, the DFD paper's σ otherwise."""
     return ARS_SIGMA if method == "ars" else SIGMA
+
+
+def parse_lookahead(text: str | float) -> float | str:
+    """--lookahead: "auto" or a number >= 0."""
+    if isinstance(text, (int, float)) and not isinstance(text, bool):
+        return float(text)
+    s = str(text).strip().lower()
+    if s == "auto":
+        return "auto"
+    try:
+        return float(s)
+    except ValueError:
+        raise OptionError(f"--lookahead must be a number >= 0 or auto, got {text!r}") from None
 
 
 def parse_reward_shift(text: str | float) -> float | str:

@@ -131,6 +131,8 @@ _FUTURE = VERDICTS.index(Verdict.FUTURE_REJECTED)
 _STALE = VERDICTS.index(Verdict.STALE_DROPPED)
 _EVALUATION = VERDICTS.index(Verdict.EVALUATION)
 MAX_TRACKED_WORKERS = 10_000
+LOOKAHEAD_UPDATES = 10
+"""--lookahead auto: F is the mean staleness of the results of this many last updates."""
 """Workers whose last status is kept; statuses from more are dropped (``status_overflow``)."""
 STATE_WINDOW_UPDATES = 100
 STATE_WINDOW_MARGIN = 2
@@ -217,6 +219,8 @@ class Learner:
         # The staleness of the oldest result in each of the last updates: how far back in the θ
         # window the next replays are likely to reach (a replay state carries that much).
         self._stalest: deque[int] = deque(maxlen=STATE_WINDOW_UPDATES)
+        # (Σ staleness, results) of the last updates, for --lookahead auto; not checkpointed
+        self._staleness_used: deque[tuple[float, int]] = deque(maxlen=LOOKAHEAD_UPDATES)
         self.obs_stat = RunningStat(self.spec.obs_dim)
         self.obs_snapshot = (
             np.zeros(self.spec.obs_dim, np.float32),
@@ -619,10 +623,14 @@ class Learner:
     def step(self) -> dict:
         """One update from the next batch; returns the metrics fields it produced."""
         batch = self.batcher.take(self.update)
+        ahead = self.opts.lookahead != 0
+        # With --lookahead the published θ runs ahead of the optimizer's, which stays the point
+        # every λ_i is measured from; without, the published θ is it (up to sign deltas' lag).
+        reference = self.theta_target if ahead else self.theta
         est = estimate(
             self.opts.method,
             batch,
-            theta_u=self.theta,
+            theta_u=reference,
             update=self.update,
             window=self.window,
             noise=self.noise,
@@ -636,22 +644,36 @@ class Learner:
                 math.fsum(t for t, _ in self._running),
                 sum(c for _, c in self._running),
             ),
+            current_nu=ahead,
         )
         self._running.append((est.reward_mean * est.used, est.used))
         self._stalest.append(est.max_staleness)
         # Before θ_{u+1} enters the window, which evicts the θ of results max_staleness old.
-        diagnostics = batch_diagnostics(batch, est, self.window, self.update, self.opts.sigma)
+        diagnostics = batch_diagnostics(
+            batch,
+            est,
+            self.window,
+            self.update,
+            self.opts.sigma,
+            theta_u=reference if ahead else None,
+        )
+        factor = 0.0
         if self.replaying:  # exact: workers recompute this θ, so it is the optimizer's
-            target = self.theta = self._replay_step(est)
+            target = published = self.theta = self._replay_step(est)
         else:
             step = self.optimizer.step(est.grad)
             target = (self.theta_target.astype(np.float64) + step).astype(np.float32)
+            published = target
+            if ahead:
+                factor = self._lookahead_factor(est)
+                published = target + factor * (target.astype(np.float64) - self.theta_target)
+                published = published.astype(np.float32)
             if self.opts.keyframe_every > 1:
-                scales, signs = quantize_delta(target, self.theta, DEFAULT_CHUNK)
+                scales, signs = quantize_delta(published, self.theta, DEFAULT_CHUNK)
                 self._delta = (self.update, scales, signs)
                 self.theta = apply_delta(self.theta, scales, signs, DEFAULT_CHUNK)
             else:
-                self.theta = target
+                self.theta = published
         self.theta_target = target
         self.update += 1
         self.window.push(self.update, self.theta)
@@ -671,12 +693,24 @@ class Learner:
             "lr": self.optimizer.lr,
             **diagnostics,
             "theta_lag_rms": 0.0
-            if target is self.theta
-            else float(np.sqrt(np.mean(np.square(target - self.theta, dtype=np.float64)))),
+            if published is self.theta
+            else float(np.sqrt(np.mean(np.square(published - self.theta, dtype=np.float64)))),
         }
+        if ahead:
+            fields["lookahead"] = factor
         if self.opts.study:
             fields["delayed_count"] = est.delayed  # the study's n_d, 0 during the warm-up
         return fields
+
+    def _lookahead_factor(self, est: Estimate) -> float:
+        """F of --lookahead for the θ about to be published: the number given, or for auto the
+        mean staleness of the results of the last LOOKAHEAD_UPDATES updates (this one's too):
+        the updates a result of the new θ will, on average, wait before it is used."""
+        if self.opts.lookahead != "auto":
+            return float(self.opts.lookahead)
+        self._staleness_used.append((est.mean_staleness * est.used, est.used))
+        count = sum(c for _, c in self._staleness_used)
+        return math.fsum(t for t, _ in self._staleness_used) / count if count else 0.0
 
     @property
     def replaying(self) -> bool:
