@@ -92,11 +92,12 @@ class LearnerOptions:
     adam_beta1: float = 0.9
     """Adam's β1, the decay of its first moment (the paper's 0.9; 0 is RMSProp-like, no momentum).
     Asynchronous updates on stale gradients act like extra momentum, which a smaller β1 offsets."""
-    lookahead: float | str = 0.0
+    lookahead: float | str = "auto"
     """dfd: workers evaluate θ_u + F × (θ_u − θ_{u−1}) (a result is used F updates after its θ,
-    on average), the optimizer's θ_u stays the reference its λ_i are measured from. F: a number
-    ≥ 0 (0: off, the paper's), or auto: the mean staleness of the last updates' results. What is
-    published is what is evaluated and saved."""
+    on average), the optimizer's θ_u stays the point its λ_i are measured from. F: a number ≥ 0
+    (0: off, the paper's), or auto: the mean staleness of the last updates' results with
+    --batch-size auto (unless θ travels as replays), else 0. What is published is what is
+    evaluated and saved."""
     optimizer: str = "auto"
     """Update rule: adam (β 0.9/0.999, ε 1e-8, gradient ascent), sgd, or auto: sgd (ARS's step
     θ += lr × g) for ars, adam otherwise."""
@@ -222,6 +223,21 @@ class LearnerOptions:
         return "adaptive" if self.batch_auto else "paper"
 
     @property
+    def replaying(self) -> bool:
+        """Whether θ travels as exact replays between keyframes (--theta-delta replay)."""
+        return self.keyframe_every > 1 and self.theta_delta == "replay"
+
+    @property
+    def resolved_lookahead(self) -> float | str:
+        """F of --lookahead: the number given; for auto, "staleness" (F follows the mean staleness
+        of the last updates' results) with --batch-size auto, dfd and no replays, else 0."""
+        if self.lookahead != "auto":
+            return float(self.lookahead)
+        if self.batch_auto and self.method == "dfd" and not self.replaying and not self.study:
+            return "staleness"
+        return 0.0
+
+    @property
     def resolved_reward_shift(self) -> float:
         """The shift the estimator applies: the number given, or for auto the env's per-step
         alive bonus under --batch-size auto and 0 (the paper's rewards) with a number."""
@@ -318,12 +334,12 @@ class LearnerOptions:
             f"--lookahead must be a number >= 0 or auto, got {self.lookahead!r}",
         )
         need(
-            self.lookahead == 0 or self.method == "dfd",
+            self.lookahead in (0, "auto") or self.method == "dfd",
             f"--lookahead is dfd's (it moves where delayed results are evaluated); "
             f"--method {self.method} uses no delayed result",
         )
         need(
-            self.lookahead == 0 or not (self.keyframe_every > 1 and self.theta_delta == "replay"),
+            self.lookahead in (0, "auto") or not self.replaying,
             "--lookahead cannot travel as --theta-delta replay (workers would have to recompute "
             "the extrapolation); use --theta-delta sign or full θ",
         )

@@ -623,7 +623,7 @@ class Learner:
     def step(self) -> dict:
         """One update from the next batch; returns the metrics fields it produced."""
         batch = self.batcher.take(self.update)
-        ahead = self.opts.lookahead != 0
+        ahead = self.opts.resolved_lookahead != 0
         # With --lookahead the published θ runs ahead of the optimizer's, which stays the point
         # every λ_i is measured from; without, the published θ is it (up to sign deltas' lag).
         reference = self.theta_target if ahead else self.theta
@@ -706,8 +706,9 @@ class Learner:
         """F of --lookahead for the θ about to be published: the number given, or for auto the
         mean staleness of the results of the last LOOKAHEAD_UPDATES updates (this one's too):
         the updates a result of the new θ will, on average, wait before it is used."""
-        if self.opts.lookahead != "auto":
-            return float(self.opts.lookahead)
+        factor = self.opts.resolved_lookahead
+        if factor != "staleness":
+            return float(factor)
         self._staleness_used.append((est.mean_staleness * est.used, est.used))
         count = sum(c for _, c in self._staleness_used)
         return math.fsum(t for t, _ in self._staleness_used) / count if count else 0.0
@@ -715,7 +716,7 @@ class Learner:
     @property
     def replaying(self) -> bool:
         """Whether θ travels as exact replays between keyframes (--theta-delta replay)."""
-        return self.opts.keyframe_every > 1 and self.opts.theta_delta == "replay"
+        return self.opts.replaying
 
     def _replay_step(self, est: Estimate) -> np.ndarray:
         """θ_{u+1} as workers will recompute it: the estimate's linear form through

@@ -1,5 +1,5 @@
 """--lookahead F: workers evaluate θ_u + F × (θ_u − θ_{u−1}), the optimizer's θ_u stays the point
-every λ_i is measured from.
+every λ_i is measured from (the default under --batch-size auto, F following the staleness).
 
 Checked against explicit λ_i = σ s_i ε_i + ψ_{u_i} − φ_u (ψ: the published θs, φ: the
 optimizer's), against Adam called directly, through a checkpoint, and for auto's F (the mean
@@ -30,8 +30,9 @@ from tests.learner.test_estimators import (
 
 
 def _learner(**kw) -> Learner:
+    kw = {"batch_size": 12, **kw}
     opts = LearnerOptions(
-        env="InvertedPendulum-v5", run_id="la", noise_size=2**20, hidden=(8,), batch_size=12, **kw
+        env="InvertedPendulum-v5", run_id="la", noise_size=2**20, hidden=(8,), **kw
     ).validate()
     return Learner.create(opts, 4, 1, 1000)
 
@@ -125,7 +126,8 @@ def test_published_theta_runs_factor_steps_ahead_of_adams(factor: float) -> None
 
 
 def test_auto_takes_the_mean_staleness_of_the_last_updates() -> None:
-    lr = _learner(lookahead="auto")
+    lr = _learner(lookahead="auto", batch_size="auto")
+    assert lr.opts.resolved_lookahead == "staleness"
     rng = np.random.default_rng(4)
     stale: list[tuple[float, int]] = []
     for _ in range(LOOKAHEAD_UPDATES + 4):
@@ -141,8 +143,27 @@ def test_auto_takes_the_mean_staleness_of_the_last_updates() -> None:
     assert 0.5 < fields["lookahead"] < 1.5  # staleness 0, 1, 2 in turn
 
 
+@pytest.mark.parametrize(
+    "kw, want",
+    [
+        ({}, "staleness"),  # the defaults: --batch-size auto, dfd, full θ
+        ({"keyframe_every": 10, "theta_delta": "sign"}, "staleness"),
+        ({"batch_size": 40}, 0.0),  # a number: the paper's learner
+        ({"method": "fd"}, 0.0),
+        ({"method": "es"}, 0.0),
+        ({"keyframe_every": 10, "theta_delta": "replay"}, 0.0),  # workers recompute θ exactly
+        ({"lookahead": 1.5, "batch_size": 40}, 1.5),
+        ({"lookahead": 0.0}, 0.0),
+    ],
+)
+def test_what_auto_resolves_to(kw: dict, want) -> None:
+    opts = LearnerOptions(env="InvertedPendulum-v5", run_id="la", **kw).validate()
+    assert opts.resolved_lookahead == want
+
+
 def test_zero_is_the_papers_learner() -> None:
-    """--lookahead 0 (the default) publishes the optimizer's θ and adds no metrics field."""
+    """F = 0 (with a numeric --batch-size, auto's too) publishes the optimizer's θ and adds no
+    metrics field."""
     lr, plain = _learner(lookahead=0.0), _learner()
     rng = np.random.default_rng(6)
     for _ in range(5):
@@ -191,7 +212,7 @@ def test_the_flag_parses_numbers_and_auto() -> None:
         ({"lookahead": 1.0, "method": "fd"}, "--lookahead is dfd's"),
         ({"lookahead": 1.0, "method": "es"}, "--lookahead is dfd's"),
         (
-            {"lookahead": "auto", "keyframe_every": 10, "theta_delta": "replay"},
+            {"lookahead": 1.0, "keyframe_every": 10, "theta_delta": "replay"},
             "--theta-delta replay",
         ),
     ],

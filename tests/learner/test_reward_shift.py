@@ -58,7 +58,8 @@ def test_bad_values_are_refused(bad: str) -> None:
 @pytest.mark.parametrize(("batch_size", "shift"), [("auto", 1.0), (12, 0.0)])
 def test_the_learner_steps_on_shifted_rewards(batch_size, shift: float) -> None:
     """Hopper-v5 with the default --reward-shift: θ follows the estimator on R − shift × length
-    and Adam, step for step; a number for --batch-size keeps the rewards as they came."""
+    and Adam, step for step; a number for --batch-size keeps the rewards as they came. (No
+    --lookahead here: it has its own test, tests/learner/test_lookahead.py.)"""
     opts = LearnerOptions(
         env="Hopper-v5",
         run_id="rs",
@@ -66,6 +67,7 @@ def test_the_learner_steps_on_shifted_rewards(batch_size, shift: float) -> None:
         hidden=(8,),
         batch_size=batch_size,
         batch_min=12,
+        lookahead=0.0,
     ).validate()
     lr = Learner.create(opts, 11, 3, 1000)
     assert lr.reward_shift == shift
