@@ -325,12 +325,7 @@ class LearnerOptions:
             f"--adam-beta1 is Adam's; the optimizer here is {self.resolved_optimizer}",
         )
         need(
-            self.lookahead == "auto"
-            or (
-                isinstance(self.lookahead, (int, float))
-                and not isinstance(self.lookahead, bool)
-                and 0.0 <= self.lookahead < float("inf")
-            ),
+            self.lookahead == "auto" or (_is_real(self.lookahead) and self.lookahead >= 0),
             f"--lookahead must be a number >= 0 or auto, got {self.lookahead!r}",
         )
         need(
@@ -347,12 +342,7 @@ class LearnerOptions:
         need(self.progress in ("auto", "bar", "log"), "--progress must be auto, bar or log")
         need(self.sigma > 0 and self.sigma < float("inf"), f"--sigma must be > 0, got {self.sigma}")
         need(
-            self.reward_shift == "auto"
-            or (
-                isinstance(self.reward_shift, (int, float))
-                and not isinstance(self.reward_shift, bool)
-                and abs(self.reward_shift) < float("inf")
-            ),
+            self.reward_shift == "auto" or _is_real(self.reward_shift),
             f"--reward-shift must be a finite number or auto, got {self.reward_shift!r}",
         )
         need(self.lr > 0 and self.lr < float("inf"), f"--lr must be > 0, got {self.lr}")
@@ -655,8 +645,8 @@ def default_sigma(method: str) -> float:
     return ARS_SIGMA if method == "ars" else SIGMA
 
 
-def parse_lookahead(text: str | float) -> float | str:
-    """--lookahead: "auto" or a number >= 0."""
+def _number_or_auto(text: str | float, error: str) -> float | str:
+    """ "auto" or a number, from a flag, a DFD_* variable or TOML; `error` names the flag."""
     if isinstance(text, (int, float)) and not isinstance(text, bool):
         return float(text)
     s = str(text).strip().lower()
@@ -665,20 +655,22 @@ def parse_lookahead(text: str | float) -> float | str:
     try:
         return float(s)
     except ValueError:
-        raise OptionError(f"--lookahead must be a number >= 0 or auto, got {text!r}") from None
+        raise OptionError(f"{error}, got {text!r}") from None
+
+
+def parse_lookahead(text: str | float) -> float | str:
+    """--lookahead: "auto" or a number >= 0."""
+    return _number_or_auto(text, "--lookahead must be a number >= 0 or auto")
 
 
 def parse_reward_shift(text: str | float) -> float | str:
     """--reward-shift: "auto" or a number."""
-    if isinstance(text, (int, float)) and not isinstance(text, bool):
-        return float(text)
-    s = str(text).strip().lower()
-    if s == "auto":
-        return "auto"
-    try:
-        return float(s)
-    except ValueError:
-        raise OptionError(f"--reward-shift must be a number or auto, got {text!r}") from None
+    return _number_or_auto(text, "--reward-shift must be a number or auto")
+
+
+def _is_real(x: object) -> bool:
+    """A finite int or float (not a bool, not a string such as "auto")."""
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and abs(x) < float("inf")
 
 
 @functools.cache

@@ -131,9 +131,9 @@ _FUTURE = VERDICTS.index(Verdict.FUTURE_REJECTED)
 _STALE = VERDICTS.index(Verdict.STALE_DROPPED)
 _EVALUATION = VERDICTS.index(Verdict.EVALUATION)
 MAX_TRACKED_WORKERS = 10_000
+"""Workers whose last status is kept; statuses from more are dropped (``status_overflow``)."""
 LOOKAHEAD_UPDATES = 10
 """--lookahead auto: F is the mean staleness of the results of this many last updates."""
-"""Workers whose last status is kept; statuses from more are dropped (``status_overflow``)."""
 STATE_WINDOW_UPDATES = 100
 STATE_WINDOW_MARGIN = 2
 """A replay state carries the θs of the last (the largest staleness of a result in the last
@@ -650,12 +650,7 @@ class Learner:
         self._stalest.append(est.max_staleness)
         # Before θ_{u+1} enters the window, which evicts the θ of results max_staleness old.
         diagnostics = batch_diagnostics(
-            batch,
-            est,
-            self.window,
-            self.update,
-            self.opts.sigma,
-            theta_u=reference if ahead else None,
+            batch, est, self.window, self.update, self.opts.sigma, theta_u=reference
         )
         factor = 0.0
         if self.replaying:  # exact: workers recompute this θ, so it is the optimizer's
