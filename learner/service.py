@@ -1049,6 +1049,11 @@ class Learner:
             "obs_snapshot": [self.obs_snapshot[0].tolist(), self.obs_snapshot[1].tolist()],
             "results_by_worker": dict(self.results_by_worker),
             "staleness_by_worker": dict(self.staleness_by_worker),
+            # the last updates' figures that the next ones depend on: the running reference's
+            # history, auto lookahead's staleness and the θ window's depth
+            "running_history": [list(x) for x in self._running],
+            "lookahead_staleness": [list(x) for x in self._staleness_used],
+            "stalest": list(self._stalest),
         }
         if isinstance(self.batcher, StudyBatcher):
             extra["study_rng_state"] = self.batcher.rng.bit_generator.state
@@ -1133,6 +1138,11 @@ class Learner:
         self.eval_history = [tuple(x) for x in extra.get("eval_history", [])]
         self.results_by_worker = Counter(extra.get("results_by_worker", {}))
         self.staleness_by_worker = Counter(extra.get("staleness_by_worker", {}))
+        self._running.extend((float(t), int(c)) for t, c in extra.get("running_history", []))
+        self._staleness_used.extend(
+            (float(t), int(c)) for t, c in extra.get("lookahead_staleness", [])
+        )
+        self._stalest.extend(int(x) for x in extra.get("stalest", []))
         saved = extra.get("update_timesteps", {})
         self.update_timesteps = {u: saved[str(u)] for u in sorted(map(int, saved))}
         if "obs_snapshot" in extra:

@@ -198,6 +198,28 @@ def test_a_checkpoint_keeps_both_thetas() -> None:
     assert np.array_equal(back.theta_target, lr.theta_target)
 
 
+@pytest.mark.parametrize("reference", ["running", "auto"])
+def test_a_resumed_run_continues_auto_s_lookahead_bit_for_bit(reference: str) -> None:
+    """auto's F and the running reference average over the last updates: a checkpoint keeps
+    those histories, so the restored learner publishes the θ the original one does."""
+    lr = _learner(lookahead="auto", batch_size="auto", reference=reference)
+    rng = np.random.default_rng(9)
+    for _ in range(LOOKAHEAD_UPDATES - 3):
+        for r in _mixed_batch(lr, rng):
+            lr.ingest_result(r)
+        lr.step()
+    back = Learner.restore(lr.opts, lr.to_state(1.0), 4, 1, 1000)
+    for _ in range(3):
+        batch = _mixed_batch(lr, rng)
+        for r in batch:
+            lr.ingest_result(r)
+            back.ingest_result(r)
+        want, got = lr.step(), back.step()
+        assert got["lookahead"] == want["lookahead"] > 0
+        assert np.array_equal(back.theta, lr.theta)
+        assert np.array_equal(back.theta_target, lr.theta_target)
+
+
 def test_the_flag_parses_numbers_and_auto() -> None:
     assert build_options({"lookahead": "auto"}).lookahead == "auto"
     assert build_options({"lookahead": "2.5"}).lookahead == 2.5
