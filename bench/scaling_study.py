@@ -16,7 +16,8 @@ timesteps and virtual seconds until the first evaluation at or above each thresh
 seed never got there within the budget: the median counts it as infinite; an evaluation counts
 at the timesteps and time of the update that made the θ it evaluated, as `dfd-learner table`
 and `plot` place it, not of the later row it was reported on), the speed-up of the
-median virtual time against the policy's smallest W (or `--baseline POLICY`'s), the final
+median virtual time against the policy's smallest W (or `--baseline POLICY`'s), the updates
+that made the first θ evaluated at or above it, the final
 evaluation (summary.json), the last and the best evaluation of the run, and the run means of
 delayed fraction and staleness. With --plot
 FILE.png (needs matplotlib) it draws virtual time and steps to the first threshold against W.
@@ -89,18 +90,19 @@ def figures(d: Path, thresholds: list[float]) -> dict | None:
     rows = [r for r in every if "timesteps" in r]
     made = {0: (0, 0.0)} | {r["update"]: (r["timesteps"], r["wall_s"]) for r in rows}
     evals = sorted(
-        (made[r["eval_update"]], r["eval_return"])
+        (made[r["eval_update"]], r["eval_return"], r["eval_update"])
         for r in every
         if r.get("eval_return") is not None and r.get("eval_update") in made
     )
     out = {"final": summary["final_eval_return"], "updates": summary["updates"]}
-    by_update = [ret for _at, ret in evals]  # in the order of the θ they evaluated
+    by_update = [ret for _at, ret, _u in evals]  # in the order of the θ they evaluated
     out["last"] = by_update[-1] if by_update else None
     out["best"] = max(by_update) if by_update else None
     for thr in thresholds:
-        hit = next((at for at, ret in evals if ret >= thr), None)
-        out[f"steps@{thr:g}"] = hit[0] if hit else math.inf
-        out[f"wall@{thr:g}"] = hit[1] if hit else math.inf
+        hit = next(((at, u) for at, ret, u in evals if ret >= thr), None)
+        out[f"steps@{thr:g}"] = hit[0][0] if hit else math.inf
+        out[f"wall@{thr:g}"] = hit[0][1] if hit else math.inf
+        out[f"updates@{thr:g}"] = hit[1] if hit else math.inf
     for k in ("delayed_fraction", "mean_staleness"):
         vals = [r[k] for r in rows if r.get(k) is not None]
         out[k] = statistics.fmean(vals) if vals else None
@@ -127,7 +129,12 @@ def table(args, cells: list[tuple[str, int, int]]) -> tuple[str, dict]:
     thr = args.thresholds
     head = ["policy", "W", "K", "N (median)", "seeds"]
     for t in thr:
-        head += [f"Msteps to {t:g}", f"virtual s to {t:g}", f"speed-up to {t:g}"]
+        head += [
+            f"Msteps to {t:g}",
+            f"virtual s to {t:g}",
+            f"speed-up to {t:g}",
+            f"updates to {t:g}",
+        ]
     head += ["final eval", "last eval", "best eval", "delayed", "staleness"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     data: dict = {}
@@ -157,6 +164,7 @@ def table(args, cells: list[tuple[str, int, int]]) -> tuple[str, dict]:
                 fmt(steps, 2, 1e6),
                 fmt(wall, 1),
                 "-" if math.isnan(speed) or math.isinf(speed) else f"{speed:.1f}×",
+                fmt([f[f"updates@{t:g}"] for f in figs]),
             ]
         row += [
             fmt([f["final"] for f in figs]),
