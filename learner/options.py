@@ -58,16 +58,17 @@ class LearnerOptions:
     batch_size: int | str = "auto"
     """Results per update N (es, ars: N evaluations, N/2 pairs), or auto: N follows the envs in
     flight (ars: 16, ARS's 8 directions on Hopper)."""
-    batch_per_env: float = 1.25
-    """With --batch-size auto: N = max(--batch-min, this × the envs in flight workers report)."""
+    batch_per_env: float = 0.625
+    """With --batch-size auto: N = max(--batch-min, this × the envs in flight workers report)
+    (40 up to 64 envs in flight, then 5 results per 8 envs)."""
     batch_min: int = 40
     """With --batch-size auto: the smallest N (also N until workers have reported)."""
-    batch_order: str = "arrival"
+    batch_order: str = "auto"
     """arrival (results in the order they come); newest (arrival order while the learner keeps
     up, the newest N once two batches or more are pending); merge (arrival order while the learner
     keeps up, every pending result, up to 8 N, in one update once two batches or more are
-    pending); or, dfd only, start (each θ's results together, once every worker has moved past
-    it)."""
+    pending); dfd only, start (each θ's results together, once every worker has moved past it);
+    or auto: merge for dfd under --batch-size auto, else arrival (the paper's learner)."""
     sigma: float = SIGMA
     """Perturbation scale σ: workers evaluate θ + σε (default 0.02; 0.025, ARS's ν, with
     --method ars)."""
@@ -228,6 +229,15 @@ class LearnerOptions:
         return self.keyframe_every > 1 and self.theta_delta == "replay"
 
     @property
+    def resolved_batch_order(self) -> str:
+        """The batch order the batcher uses: the one given; for auto, merge (a learner that has
+        fallen behind catches up in one update instead of letting staleness, and auto lookahead's
+        F with it, grow) for dfd under --batch-size auto, else arrival."""
+        if self.batch_order != "auto":
+            return self.batch_order
+        return "merge" if self.batch_auto and self.method == "dfd" else "arrival"
+
+    @property
     def resolved_lookahead(self) -> float | str:
         """F of --lookahead: the number given; for auto, "staleness" (F follows the mean staleness
         of the last updates' results) with --batch-size auto, dfd and no replays, else 0."""
@@ -376,15 +386,15 @@ class LearnerOptions:
                 f"(--batch-size / 2 = {directions}), got {self.ars_top_b}",
             )
         need(
-            self.batch_order in ORDERS,
-            f"--batch-order must be one of {', '.join(ORDERS)}, not {self.batch_order!r}",
+            self.batch_order in ORDERS or self.batch_order == "auto",
+            f"--batch-order must be auto or one of {', '.join(ORDERS)}, not {self.batch_order!r}",
         )
         need(
             self.batch_order != "start" or self.method == "dfd",
             f"--batch-order start needs --method dfd, not {self.method}",
         )
         need(
-            self.batch_order not in ("newest", "merge") or self.method != "ars",
+            self.resolved_batch_order not in ("newest", "merge") or self.method != "ars",
             f"--batch-order {self.batch_order} does not apply to --method ars (its batches are "
             "pairs)",
         )
@@ -463,7 +473,7 @@ class LearnerOptions:
             "θ of update u − K must still be in the window",
         )
         need(
-            self.batch_order == "arrival",
+            self.resolved_batch_order == "arrival",
             f"--study-delay needs --batch-order arrival, not {self.batch_order}",
         )
 

@@ -129,3 +129,40 @@ def test_merge_is_for_dfd_fd_and_es_not_ars() -> None:
         LearnerOptions(env="Hopper-v5", method="ars", batch_order="merge").validate()
     with pytest.raises(ValueError, match="ars"):
         Batcher(4, method="ars", order="merge")
+
+
+@pytest.mark.parametrize(
+    "kw, want",
+    [
+        ({}, "merge"),  # the defaults: dfd, --batch-size auto
+        ({"batch_size": 40}, "arrival"),  # a number is the paper's learner
+        ({"method": "fd"}, "arrival"),
+        ({"method": "es"}, "arrival"),
+        ({"method": "ars"}, "arrival"),
+        ({"batch_order": "newest"}, "newest"),
+        ({"batch_order": "arrival"}, "arrival"),
+    ],
+)
+def test_what_auto_resolves_to(kw: dict, want: str) -> None:
+    opts = LearnerOptions(env="Hopper-v5", **kw).validate()
+    assert opts.resolved_batch_order == want
+
+
+def test_the_default_learner_merges_a_backlog() -> None:
+    """Under the defaults a learner two batches behind takes them in one update, and the summary
+    names the order it used."""
+    opts = LearnerOptions(
+        env="InvertedPendulum-v5", run_id="auto", noise_size=2**16, hidden=(4,)
+    ).validate()
+    lr = Learner.create(opts, 4, 1, 1000)
+    n = lr.batcher.batch_size
+    lr.ingest_records(None, cols(*[0] * (BEHIND_BATCHES * n + 3), first_seed=100), 0.0)
+    assert lr.step()["batch_size"] == BEHIND_BATCHES * n + 3
+    assert lr.summary(1.0, "test")["batch_order"] == "merge"
+    paper = LearnerOptions(
+        env="InvertedPendulum-v5", run_id="n40", noise_size=2**16, hidden=(4,), batch_size=40
+    ).validate()
+    lr = Learner.create(paper, 4, 1, 1000)
+    lr.ingest_records(None, cols(*[0] * 83, first_seed=100), 0.0)
+    assert lr.step()["batch_size"] == 40
+    assert lr.summary(1.0, "test")["batch_order"] == "arrival"

@@ -61,7 +61,7 @@ def test_start_order_needs_dfd() -> None:
         Batcher(4, order="finish")
     with pytest.raises(OptionError, match="--batch-order start needs --method dfd"):
         LearnerOptions(env="Hopper-v5", method="es", batch_order="start").validate()
-    with pytest.raises(OptionError, match="--batch-order must be one of"):
+    with pytest.raises(OptionError, match="--batch-order must be auto or one of"):
         LearnerOptions(env="Hopper-v5", batch_order="sorted").validate()
 
 
