@@ -54,6 +54,15 @@ def test_the_rule() -> None:
         auto_batch_size(4, 0.0, 8)
 
 
+def test_the_default_rule_is_40_up_to_64_envs_then_five_per_eight() -> None:
+    """The defaults' N (docs/scaling.md: at 64 one-env workers N = 40 reached Hopper-v5's 2000
+    in 2.3x fewer steps than N = 80)."""
+    lr = _learner(batch_size="auto")
+    for envs, n in ((8, 40), (64, 40), (65, 41), (128, 80), (1024, 640)):
+        lr.ingest_status(KEYS.status("a"), _status(envs), now=0.0)
+        assert lr.batcher.batch_size == n, envs
+
+
 def test_auto_follows_the_envs_workers_report() -> None:
     lr = _learner(batch_size="auto", batch_per_env=2.0, batch_min=10)
     assert lr.batcher.batch_size == 10  # nobody has reported yet
