@@ -56,7 +56,7 @@ def test_the_rule() -> None:
 
 def test_the_default_rule_is_40_up_to_64_envs_then_five_per_eight() -> None:
     """The defaults' N (docs/scaling.md: at 64 one-env workers N = 40 reached Hopper-v5's 2000
-    in 2.3x fewer steps than N = 80)."""
+    in about half the steps of N = 80)."""
     lr = _learner(batch_size="auto")
     for envs, n in ((8, 40), (64, 40), (65, 41), (128, 80), (1024, 640)):
         lr.ingest_status(KEYS.status("a"), _status(envs), now=0.0)
