@@ -351,7 +351,7 @@ class Learner:
             self._ingest_one_by_one(block, now)
             return
         taken = self._take_in(results, now)
-        if self.opts.resolved_batch_order == "start":
+        if self.batcher.order == "start":
             ends = np.cumsum(sizes).tolist()
             for (worker, _, _), a, b in zip(block, [0, *ends[:-1]], ends, strict=True):
                 if worker is not None:
@@ -387,7 +387,7 @@ class Learner:
         if not isinstance(results, ResultColumns):
             results = ResultColumns.from_results(results)
         accepted = self.ingest_columns(results, now)
-        if self.opts.resolved_batch_order == "start" and worker is not None:
+        if self.batcher.order == "start" and worker is not None:
             self._track_finished(worker, results.update_n, now)
         if worker is not None and accepted:
             age_n = self.update - results.update_n
@@ -1005,7 +1005,7 @@ class Learner:
             "timesteps": timesteps,
             "updates": self.update,
             "theta_skipped": self.theta_skipped,
-            "batch_order": self.opts.resolved_batch_order,
+            "batch_order": self.batcher.order,
             "newest_batches": self.batcher.newest_batches,
             "merged_batches": self.batcher.merged_batches,
             "wall_s": round(wall_s, 3),
