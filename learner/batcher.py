@@ -76,7 +76,8 @@ ORDERS = ("arrival", "start", "newest", "merge")
 arrival order while the learner keeps up and the newest N once it has fallen behind; or in
 arrival order, every pending result (up to MERGE_MAX_BATCHES × N) in one update once behind."""
 BEHIND_BATCHES = 2
-"""order="newest" or "merge": with this many batches or more pending, the learner is behind."""
+"""order="newest" or "merge", by default: with this many batches or more pending, the learner is
+behind (`Batcher(behind_batches=...)`, --behind-batches)."""
 MERGE_MAX_BATCHES = 8
 """order="merge": the most results one update takes, in batches (bounds an update's time)."""
 
@@ -466,6 +467,7 @@ class Batcher:
         method: str = "dfd",
         max_pending: int | None = None,
         order: str = "arrival",
+        behind_batches: int = BEHIND_BATCHES,
     ) -> None:
         if order not in ORDERS:
             raise ValueError(f"unknown order {order!r}; expected one of {ORDERS}")
@@ -475,6 +477,8 @@ class Batcher:
             raise ValueError(f"order={order!r} does not apply to ars (its batches are pairs)")
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if behind_batches < 1:
+            raise ValueError(f"behind_batches must be >= 1, got {behind_batches}")
         if max_staleness < 0:
             raise ValueError(f"max_staleness must be >= 0, got {max_staleness}")
         if method not in METHODS:
@@ -502,6 +506,8 @@ class Batcher:
         self.merged_batches = 0
         """order="merge": updates that took more than one batch because the learner was behind."""
         self.order = order
+        self.behind_batches = int(behind_batches)
+        """order="newest" or "merge": batches pending from which the learner counts as behind."""
         self._current_only = method != "dfd"
         """Whether a result of an older θ is DISCARDED (fd, es, ars; the study's batches)."""
         self._closed = -1
@@ -625,9 +631,9 @@ class Batcher:
         """Exactly `batch_size` results in arrival order; the rest stay for the next update.
 
         order="start": once a θ is closed, every released result (whole θ, however many);
-        before, the arrival-order batch. order="newest": with BEHIND_BATCHES batches or more
+        before, the arrival-order batch. order="newest": with `behind_batches` batches or more
         pending, the newest `batch_size` (in arrival order); older ones stay pending.
-        order="merge": with BEHIND_BATCHES batches or more pending, the oldest pending results,
+        order="merge": with `behind_batches` batches or more pending, the oldest pending results,
         all of them up to MERGE_MAX_BATCHES × `batch_size`, as one batch.
         A sequence of `Result` (held as columns, which the estimators read directly). For ars:
         the first `batch_size / 2` antithetic pairs to complete, both halves, in arrival order.
@@ -644,10 +650,10 @@ class Batcher:
             mask = self._pending.updates() <= self._closed
             batch = self._pending.view().select(mask)
             self._pending.keep(~mask)
-        elif self.order == "newest" and len(self._pending) >= BEHIND_BATCHES * self.batch_size:
+        elif self.order == "newest" and self._behind():
             batch = self._pending.pop_newest(self.batch_size)
             self.newest_batches += 1
-        elif self.order == "merge" and len(self._pending) >= BEHIND_BATCHES * self.batch_size:
+        elif self.order == "merge" and self._behind():
             batch = self._pending.pop(min(len(self._pending), MERGE_MAX_BATCHES * self.batch_size))
             self.merged_batches += 1
         else:
@@ -655,6 +661,9 @@ class Batcher:
         self.batches += 1
         self.taken += len(batch)
         return batch
+
+    def _behind(self) -> bool:
+        return len(self._pending) >= self.behind_batches * self.batch_size
 
     def _pairs(self) -> tuple[np.ndarray, np.ndarray]:
         return antithetic_pairs(self._pending.view().seed_n)

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from dfd.learner.batcher import DEFAULT_MAX_STALENESS, ORDERS
+from dfd.learner.batcher import BEHIND_BATCHES, DEFAULT_MAX_STALENESS, ORDERS
 from dfd.learner.estimators import COHORT_SCALES, DIRECTIONS, REFERENCES
 from dfd.protocol.policy import INIT_SCHEMES
 
@@ -69,6 +69,9 @@ class LearnerOptions:
     keeps up, every pending result, up to 8 N, in one update once two batches or more are
     pending); dfd only, start (each θ's results together, once every worker has moved past it);
     or auto: merge for dfd under --batch-size auto, else arrival (the paper's learner)."""
+    behind_batches: int = BEHIND_BATCHES
+    """--batch-order newest or merge (auto's merge included): with this many batches of results
+    or more waiting, the learner counts as behind (default 2)."""
     sigma: float = SIGMA
     """Perturbation scale σ: workers evaluate θ + σε (default 0.02; 0.025, ARS's ν, with
     --method ars)."""
@@ -397,6 +400,12 @@ class LearnerOptions:
             self.resolved_batch_order not in ("newest", "merge") or self.method != "ars",
             f"--batch-order {self.batch_order} does not apply to --method ars (its batches are "
             "pairs)",
+        )
+        need(
+            isinstance(self.behind_batches, int)
+            and not isinstance(self.behind_batches, bool)
+            and self.behind_batches >= 1,
+            f"--behind-batches must be a whole number >= 1, got {self.behind_batches}",
         )
         need(
             0 < self.batch_per_env < float("inf"),

@@ -210,7 +210,11 @@ class Learner:
                 )
         else:
             self.batcher = Batcher(
-                o.initial_batch_size, o.max_staleness, o.method, order=o.resolved_batch_order
+                o.initial_batch_size,
+                o.max_staleness,
+                o.method,
+                order=o.resolved_batch_order,
+                behind_batches=o.behind_batches,
             )
         self.evals = EvalTracker()
         # (sum, count) of the shifted rewards of the last batches, for --reference running;

@@ -166,3 +166,38 @@ def test_the_default_learner_merges_a_backlog() -> None:
     lr.ingest_records(None, cols(*[0] * 83, first_seed=100), 0.0)
     assert lr.step()["batch_size"] == 40
     assert lr.summary(1.0, "test")["batch_order"] == "arrival"
+
+
+@pytest.mark.parametrize("order", ["merge", "newest"])
+def test_behind_batches_sets_how_big_a_backlog_counts_as_behind(order: str) -> None:
+    n = 3
+    b = Batcher(n, order=order, behind_batches=4)
+    b.add_columns(cols(*[0] * (4 * n - 1)), 0)  # one short of four batches: arrival order
+    assert list(b.take(0).seed_n) == [0, 1, 2]
+    assert b.merged_batches == b.newest_batches == 0
+    b.add_columns(cols(*[0] * 4, first_seed=100), 0)  # 4 n pending now
+    batch = b.take(0)
+    if order == "merge":
+        assert len(batch) == 4 * n and b.merged_batches == 1
+    else:
+        assert list(batch.seed_n) == [101, 102, 103] and b.newest_batches == 1
+
+
+def test_the_learner_passes_behind_batches_to_its_batcher() -> None:
+    opts = LearnerOptions(
+        env="InvertedPendulum-v5", run_id="bb", noise_size=2**16, hidden=(4,), behind_batches=3
+    ).validate()
+    lr = Learner.create(opts, 4, 1, 1000)
+    n = lr.batcher.batch_size
+    lr.ingest_records(None, cols(*[0] * (2 * n + 1), first_seed=100), 0.0)
+    assert lr.step()["batch_size"] == n  # two batches waiting are not "behind" at 3
+    lr.ingest_records(None, cols(*[0] * (2 * n), first_seed=500), 0.0)
+    assert lr.step()["batch_size"] == 3 * n + 1  # now 3 n + 1: merged
+
+
+@pytest.mark.parametrize("bad", [0, -1, 2.5, True])
+def test_behind_batches_must_be_a_whole_number_from_one(bad) -> None:
+    with pytest.raises(OptionError, match="--behind-batches must be a whole number >= 1"):
+        LearnerOptions(env="Hopper-v5", behind_batches=bad).validate()
+    with pytest.raises(ValueError, match="behind_batches"):
+        Batcher(4, order="merge", behind_batches=0)
