@@ -11,8 +11,11 @@ discussion of systems that collect results faster than they update):
 - ``staleness_return_corr``: Pearson correlation of u − u_i with the reward over the batch;
 - ``r_ref`` and ``r_ref_from_current``: where R̃_ref came from (the perturbations of θ_u when they
   are ≥ 20 % of the batch, else the batch mean); ``cohort_reference``: whether this batch compared
-  each result with its own θ_{u_i}'s mean instead (``--reference cohort``, or ``adaptive`` with
-  more than half of the batch delayed);
+  each result with its own θ_{u_i}'s mean instead (``--reference cohort``);
+  ``running_reference``: whether it compared every result with the mean of this batch and the
+  ones before it (``--reference running``, or ``adaptive`` with more than half of the batch
+  delayed); ``epsilon_direction``: whether its delayed results pointed along σε_i alone
+  (``--delayed-direction epsilon``, or ``auto`` under the running reference);
 - ``nu_over_sigma_eps``: mean over delayed results of ‖ν_i‖ / (σ √d), how large the offset
   θ_u − θ_{u_i} is next to a perturbation σε (‖ε‖ ≈ √d);
 - ``delayed_weight_share``: Σ|w_i| over delayed results ÷ Σ|w_i|, their share of the estimate;
@@ -73,6 +76,8 @@ def batch_diagnostics(
         "r_ref": float(est.r_ref),
         "r_ref_from_current": bool(est.r_ref_from_current),
         "cohort_reference": est.reference == "cohort",
+        "running_reference": est.reference == "running",
+        "epsilon_direction": est.method == "dfd" and est.direction == "epsilon",
         "centered_rms": float(est.centered_rms),
         "nu_over_sigma_eps": None,
         "delayed_weight_share": None,

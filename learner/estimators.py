@@ -71,7 +71,7 @@ METHODS = ("dfd", "fd", "es", "ars")
 REFERENCES = ("paper", "cohort", "adaptive", "running")
 """What R̃_i is compared with: "paper" — R̃_ref, the estimate of R(θ_u) (below); "cohort" — the
 mean standardized reward of the batch's results evaluated on the same θ_{u_i}; "adaptive" —
-cohort when more than COHORT_ABOVE_DELAYED of the used results are delayed and their episodes
+running when more than COHORT_ABOVE_DELAYED of the used results are delayed and their episodes
 are not all of one length, else paper; "running" — the mean reward of the results of this batch
 and the RUNNING_BATCHES − 1 before it (the `history` the learner passes), one baseline for every
 result whatever θ it came from and whichever batch its episode's length put it in."""
@@ -79,11 +79,15 @@ RUNNING_BATCHES = 4
 """Batches the running reference averages, this one included: at 64 one-env workers and N = 40,
 160 results, ~2.5 rounds of the episodes in flight, so the short episodes of a θ (back first) and
 its long ones (back batches later) are measured against the same baseline."""
-DIRECTIONS = ("lambda", "epsilon")
+DIRECTIONS = ("lambda", "epsilon", "auto")
 """dfd's direction for a delayed result: "lambda" — the paper's λ_i = σε_i + θ_{u_i} − θ_u (a
 finite difference about θ_u); "epsilon" — σε_i alone, the perturbation as evaluated about its own
 θ_{u_i} (a stale gradient, as asynchronous SGD uses one; the reference still decides what R̃_i is
-compared with)."""
+compared with); "auto" — epsilon where the batch's reference is the running one, lambda
+elsewhere. A θ's results reach the learner in several batches, sorted by episode length, and the
+running baseline is the same for all of them, so over its batches each θ contributes
+Σ (R_i − b) σε_i, the estimate of the whole θ; with λ each batch's share would also carry
+−ν Σ (R_i − b), which no longer cancels within a batch and grows with the batch's lateness."""
 COHORT_SCALES = ("batch", "within")
 """How the cohort reference scales R̃_i − R̃_cohort: "batch" — by the batch's standard deviation,
 the same as the paper's reference (between-θ spread included, which the centring then removes,
@@ -91,11 +95,14 @@ so the step shrinks as that spread grows); "within" — to unit root mean square
 i.e. by what the centring leaves, so the weights have the scale of the paper's reference whatever
 share of the batch's variance lies between θs."""
 COHORT_ABOVE_DELAYED = 0.5
-"""Results of older θ come back late because their episodes were long, so they score higher than
+"""Above this share of delayed results (of mixed lengths) "adaptive" uses the running reference.
+Results of older θ come back late because their episodes were long, so they score higher than
 the current results for a reason unrelated to their ε, and the paper's R̃_ref turns that into a
 pull back toward the older θ. Measured on Hopper-v5 (docs/scaling.md, 3 seeds each): with 25 % of
-the batch delayed the paper's reference learned best (cohort lost the between-θ contrast, which is
-then mostly signal); with 80 % delayed the cohort reference did."""
+the batch delayed the paper's reference learned best; with most of the batch delayed the cohort
+reference beat the paper's, and the running one (with the epsilon direction) beat the cohort's,
+which keeps only the spread within (θ, batch) pieces: 43 % of a θ's reward variance at 64
+one-env workers, 23 % at 16 × 16 (bench/batch_composition.py)."""
 
 # R(θ_u) is taken from the perturbations of θ_u when they are at least this share of the batch
 # (paper appendix, eq. average_calculation); a Fraction so that e.g. 3 of 15 compares exactly.
@@ -159,8 +166,10 @@ class Estimate:
     scale, before any cohort rescaling: ≈ 1 for the paper's reference, the within-θ share of the
     batch's spread for the cohort's (0 when all rewards are equal)."""
     reference: str = "paper"
-    """The reference this batch used (adaptive resolved to paper or cohort; "ranks" for es,
+    """The reference this batch used (adaptive resolved to paper or running; "ranks" for es,
     "top-b" for ars)."""
+    direction: str = "lambda"
+    """dfd: the direction its delayed results pointed along (auto resolved: lambda or epsilon)."""
     directions: int = 0
     """ars: the complete antithetic pairs of θ_u in the batch (the best `top_b` enter the step)."""
     unpaired: int = 0
@@ -224,7 +233,7 @@ def estimate(
     reference: str = "paper",
     reward_shift: float = 0.0,
     top_b: int | None = None,
-    direction: str = "lambda",
+    direction: str = "auto",
     cohort_scale: str = "batch",
     history: tuple[float, int] = (0.0, 0),
     current_nu: bool = False,
@@ -243,7 +252,8 @@ def estimate(
     `top_b` is ARS's b, the directions kept per step (ars only, where it is required, >= 1).
 
     `direction` (dfd, one of DIRECTIONS) is what a delayed result points along: the paper's λ_i,
-    or its σε_i alone ("epsilon": ν = θ_u − θ_{u_i} is left out of the step and of ‖λ_i‖²).
+    or its σε_i alone ("epsilon": ν = θ_u − θ_{u_i} is left out of the step and of ‖λ_i‖²), or
+    "auto": epsilon when the batch's reference (adaptive resolved) is running, else lambda.
 
     `cohort_scale` (one of COHORT_SCALES) is how the cohort reference's centred rewards are scaled.
 
@@ -379,7 +389,7 @@ def estimate(
             lengths = length_n[keep]
             selected = bool(np.any(lengths != lengths[0]))
             many_delayed = n - n_current > COHORT_ABOVE_DELAYED * n
-            reference = "cohort" if selected and many_delayed else "paper"
+            reference = "running" if selected and many_delayed else "paper"
         if reference == "running":
             baseline = (history_sum + float(reward_n.sum())) / (history_count + n)
             r_ref = (baseline - reward_mean) / reward_std
@@ -397,6 +407,8 @@ def estimate(
     if reference == "cohort" and cohort_scale == "within" and centered_rms > 0:
         centered_n = centered_n / centered_rms
 
+    if direction == "auto":
+        direction = "epsilon" if reference == "running" else "lambda"
     theta_u64 = theta_u.astype(np.float64)
     grad = np.zeros(d)
     weights_n = np.empty(n)
@@ -470,6 +482,7 @@ def estimate(
         lambda_dot_nu_n=lambda_dot_nu_n,
         centered_rms=centered_rms,
         reference="ranks" if method == "es" else reference,
+        direction=direction,
         offsets_n=offset_n,
         signs_n=sign_n,
         nu_updates=np.array(nu_updates, dtype=np.int64),

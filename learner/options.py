@@ -76,15 +76,18 @@ class LearnerOptions:
     """Perturbation scale σ: workers evaluate θ + σε (default 0.02; 0.025, ARS's ν, with
     --method ars)."""
     reference: str = "auto"
-    """dfd's baseline for R̃_i: paper (R̃_ref), cohort (same-θ_{u_i} mean), adaptive, running
-    (the mean reward of this batch and the 3 before it, the same for every result) or auto."""
+    """dfd's baseline for R̃_i: paper (R̃_ref), cohort (same-θ_{u_i} mean), running (the mean
+    reward of this batch and the 3 before it, the same for every result), adaptive (running for
+    a batch mostly of delayed results of mixed lengths, else paper) or auto: adaptive with
+    --batch-size auto, paper with a number."""
     reward_shift: float | str = "auto"
     """Subtracted per env step from training rewards (R − shift × length; eval returns unchanged);
     auto: the env's alive bonus (Hopper-v5 1, Humanoid-v5 5) with --batch-size auto or ars,
     else 0."""
-    delayed_direction: str = "lambda"
+    delayed_direction: str = "auto"
     """dfd: what a delayed result's perturbation points along: lambda (the paper's σε_i + θ_{u_i}
-    − θ_u) or epsilon (σε_i alone, a stale gradient about its own θ_{u_i})."""
+    − θ_u), epsilon (σε_i alone, a stale gradient about its own θ_{u_i}) or auto: epsilon in the
+    batches that use the running reference, lambda in the others (always, with the paper's)."""
     cohort_scale: str = "batch"
     """dfd/fd, the cohort reference: how a result's reward minus its θ's mean is scaled: batch
     (by the batch's standard deviation, as the paper's reference) or within (to unit root mean

@@ -483,9 +483,11 @@ def test_cohort_reference_ignores_a_reward_offset_per_cohort(noise: NoiseTable) 
         grad(base, "nope")
 
 
-def test_adaptive_reference_is_cohort_only_with_many_delayed_results_of_mixed_lengths(
+def test_adaptive_reference_is_running_only_with_many_delayed_results_of_mixed_lengths(
     noise: NoiseTable,
 ) -> None:
+    """adaptive: the running reference (and, under the auto direction, σε_i alone) for a batch
+    mostly of delayed results of mixed lengths; the paper's reference and λ_i otherwise."""
     d = 19
     rng = np.random.default_rng(13)
     thetas = theta_history(rng, d, updates=3, step=0.2)
@@ -510,13 +512,13 @@ def test_adaptive_reference_is_cohort_only_with_many_delayed_results_of_mixed_le
 
     mostly_delayed = [0] * 8 + [1] * 16 + [2] * 16  # 80 % delayed
     few_delayed = [0] * 30 + [1] * 10  # 25 % delayed
-    for staleness, length, want in (
-        (mostly_delayed, None, "cohort"),
-        (few_delayed, None, "paper"),
-        (mostly_delayed, 1000, "paper"),  # one episode length: no selection by length
+    for staleness, length, want, direction in (
+        (mostly_delayed, None, "running", "epsilon"),
+        (few_delayed, None, "paper", "lambda"),
+        (mostly_delayed, 1000, "paper", "lambda"),  # one episode length: no selection by length
     ):
         got = grad(staleness, "adaptive", length)
-        assert got.reference == want
+        assert got.reference == want and got.direction == direction
         np.testing.assert_array_equal(got.grad, grad(staleness, want, length).grad)
 
 
@@ -584,7 +586,7 @@ def test_reward_shift_is_the_estimate_of_rewards_minus_shift_per_step(
         est(base, float("nan"))
 
 
-@pytest.mark.parametrize("reference_name", ["paper", "cohort"])
+@pytest.mark.parametrize("reference_name", ["paper", "cohort", "running"])
 def test_epsilon_direction_leaves_nu_out(reference_name: str, noise: NoiseTable) -> None:
     """direction="epsilon": each result points along σ s ε_i / ‖σε_i‖², whatever θ it came from;
     the reward centring (reference) is the same as with λ."""
@@ -595,12 +597,17 @@ def test_epsilon_direction_leaves_nu_out(reference_name: str, noise: NoiseTable)
         rng, noise, thetas, [0, 0, 1, 2, 1, 0, 3, 2, 0, 1], lambda a: float(a.sum())
     )
     got = run("dfd", results, thetas, noise, reference=reference_name, direction="epsilon")
-    lam = run("dfd", results, thetas, noise, reference=reference_name)
+    lam = run("dfd", results, thetas, noise, reference=reference_name, direction="lambda")
+    auto = run("dfd", results, thetas, noise, reference=reference_name)
+    # auto: epsilon under the running reference (one baseline for every θ), λ under the others
+    np.testing.assert_array_equal(auto.grad, (got if reference_name == "running" else lam).grad)
     rewards = np.array([r.reward for r in results])
     z = (rewards - rewards.mean()) / rewards.std()
     ups = np.array([r.update for r in results])
     if reference_name == "cohort":
         z = z - np.array([z[ups == v].mean() for v in ups])
+    elif reference_name == "running":  # no history: the batch's own mean
+        pass
     else:
         cur = ups == len(thetas) - 1
         z = z - z[cur].mean()
@@ -635,7 +642,10 @@ def test_delayed_direction_option_is_checked() -> None:
     from dfd.learner.options import LearnerOptions, OptionError
 
     assert LearnerOptions(env="Hopper-v5", delayed_direction="epsilon").validate()
-    with pytest.raises(OptionError, match="--delayed-direction must be one of lambda, epsilon"):
+    assert LearnerOptions(env="Hopper-v5").delayed_direction == "auto"
+    with pytest.raises(
+        OptionError, match="--delayed-direction must be one of lambda, epsilon, auto"
+    ):
         LearnerOptions(env="Hopper-v5", delayed_direction="nu").validate()
 
 
@@ -682,11 +692,11 @@ def test_cohort_scale_leaves_the_paper_reference_and_equal_rewards_alone(
     a = run("dfd", results, thetas, noise, reference="paper", cohort_scale="within")
     b = run("dfd", results, thetas, noise, reference="paper")
     np.testing.assert_array_equal(a.grad, b.grad)
-    # adaptive applies it only where it resolves to the cohort reference
+    # adaptive never resolves to the cohort reference, so the scale leaves it alone too
     adaptive = run("dfd", results, thetas, noise, reference="adaptive", cohort_scale="within")
-    cohort = run("dfd", results, thetas, noise, reference="cohort", cohort_scale="within")
-    assert adaptive.reference == "cohort"
-    np.testing.assert_array_equal(adaptive.grad, cohort.grad)
+    running = run("dfd", results, thetas, noise, reference="running")
+    assert adaptive.reference == "running"
+    np.testing.assert_array_equal(adaptive.grad, running.grad)
     flat = [Result(5.0, r.seed, r.length, r.update) for r in results]
     est = run("dfd", flat, thetas, noise, reference="cohort", cohort_scale="within")
     assert est.centered_rms == 0.0 and not est.grad.any()
@@ -727,7 +737,9 @@ def test_running_reference_matches_per_sample_reference(noise: NoiseTable) -> No
     )
     u = len(thetas) - 1
     for history in ((0.0, 0), (123.0, 120), (-40.0, 80)):
-        est = run("dfd", results, thetas, noise, reference="running", history=history)
+        est = run(
+            "dfd", results, thetas, noise, reference="running", history=history, direction="lambda"
+        )
         assert_matches(est.grad, reference_running(results, thetas, u, noise, SIGMA, history))
         rewards = np.array([r.reward for r in results])
         baseline = (history[0] + rewards.sum()) / (history[1] + rewards.size)

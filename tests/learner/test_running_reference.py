@@ -48,3 +48,44 @@ def test_running_is_a_reference_the_options_accept() -> None:
     assert LearnerOptions(reference="running").validate().resolved_reference == "running"
     with pytest.raises(OptionError, match="--reference must be one of"):
         LearnerOptions(reference="ema").validate()
+
+
+def mixed(first_seed: int, current: int, delayed: int, update: int) -> ResultColumns:
+    """`current` results of θ_update and `delayed` of θ_{update−1}, of mixed lengths."""
+    rows = [Result(float(i % 5), first_seed + 7 * i, 10 + i, update) for i in range(current)]
+    rows += [
+        Result(float(i % 3) + 2.0, first_seed + 7 * (current + i), 50 + i, update - 1)
+        for i in range(delayed)
+    ]
+    return ResultColumns.from_results(rows)
+
+
+def test_the_default_learner_uses_the_running_reference_and_epsilon_for_delayed_batches() -> None:
+    """Under the defaults a batch mostly of delayed results of mixed lengths is measured against
+    the running baseline with each delayed result along its own σε_i (metrics say so); a batch
+    mostly of current results keeps the paper's R̃_ref and λ_i, and so does any batch under a
+    numeric --batch-size (the paper's estimator)."""
+    auto = LearnerOptions(
+        env="InvertedPendulum-v5", run_id="auto", noise_size=2**16, hidden=(4,), eval_episodes=0
+    ).validate()
+    paper = LearnerOptions(
+        env="InvertedPendulum-v5",
+        run_id="n40",
+        noise_size=2**16,
+        hidden=(4,),
+        eval_episodes=0,
+        batch_size=40,
+    ).validate()
+    for opts, want_delayed in ((auto, (True, True)), (paper, (False, False))):
+        lr = Learner.create(opts, 4, 1, 1000)
+        n = lr.batcher.batch_size
+        lr.ingest_records(None, batch([float(i % 7) for i in range(n)], 0, 100), 0.0)
+        lr.step()  # θ_1 now exists; the next batch is 80 % of θ_0
+        lr.ingest_records(None, mixed(1000, n // 5, n - n // 5, 1), 0.0)
+        fields = lr.step()
+        assert (fields["running_reference"], fields["epsilon_direction"]) == want_delayed
+        assert lr.last_estimate.delayed == n - n // 5
+        lr.ingest_records(None, mixed(5000, n - n // 5, n // 5, 2), 0.0)
+        fields = lr.step()  # mostly current: the paper's reference either way
+        assert not fields["running_reference"] and not fields["epsilon_direction"]
+        assert lr.last_estimate.reference == "paper" and lr.last_estimate.direction == "lambda"
