@@ -18,16 +18,15 @@ def batch(rewards: list[float], update: int, first_seed: int) -> ResultColumns:
     )
 
 
-def test_each_update_uses_the_mean_of_this_and_the_last_batches() -> None:
-    opts = LearnerOptions(
-        env="InvertedPendulum-v5",
-        run_id="running",
-        noise_size=2**16,
-        hidden=(4,),
-        batch_size=4,
-        reference="running",
-        reward_shift=0.0,
+def options(run_id: str, **kw) -> LearnerOptions:
+    """A small InvertedPendulum learner's validated options."""
+    return LearnerOptions(
+        env="InvertedPendulum-v5", run_id=run_id, noise_size=2**16, hidden=(4,), **kw
     ).validate()
+
+
+def test_each_update_uses_the_mean_of_this_and_the_last_batches() -> None:
+    opts = options("running", batch_size=4, reference="running", reward_shift=0.0)
     lr = Learner.create(opts, 4, 1, 1000)
     means = []
     for u in range(6):
@@ -65,17 +64,8 @@ def test_the_default_learner_uses_the_running_reference_and_epsilon_for_delayed_
     the running baseline with each delayed result along its own σε_i (metrics say so); a batch
     mostly of current results keeps the paper's R̃_ref and λ_i, and so does any batch under a
     numeric --batch-size (the paper's estimator)."""
-    auto = LearnerOptions(
-        env="InvertedPendulum-v5", run_id="auto", noise_size=2**16, hidden=(4,), eval_episodes=0
-    ).validate()
-    paper = LearnerOptions(
-        env="InvertedPendulum-v5",
-        run_id="n40",
-        noise_size=2**16,
-        hidden=(4,),
-        eval_episodes=0,
-        batch_size=40,
-    ).validate()
+    auto = options("auto", eval_episodes=0)
+    paper = options("n40", eval_episodes=0, batch_size=40)
     for opts, want_delayed in ((auto, (True, True)), (paper, (False, False))):
         lr = Learner.create(opts, 4, 1, 1000)
         n = lr.batcher.batch_size
