@@ -16,6 +16,8 @@ discussion of systems that collect results faster than they update):
   ones before it (``--reference running``, or ``adaptive`` with more than half of the batch
   delayed); ``epsilon_direction``: whether its delayed results pointed along σε_i alone
   (``--delayed-direction epsilon``, or ``auto`` under the running reference);
+  ``running_scale_factor``: this batch's reward standard deviation over the running reference's
+  (``--running-scale running``; 1.0 when the batch's own scale was used);
 - ``nu_over_sigma_eps``: mean over delayed results of ‖ν_i‖ / (σ √d), how large the offset
   θ_u − θ_{u_i} is next to a perturbation σε (‖ε‖ ≈ √d);
 - ``delayed_weight_share``: Σ|w_i| over delayed results ÷ Σ|w_i|, their share of the estimate;
@@ -79,6 +81,7 @@ def batch_diagnostics(
         "running_reference": est.reference == "running",
         "epsilon_direction": est.method == "dfd" and est.direction == "epsilon",
         "centered_rms": float(est.centered_rms),
+        "running_scale_factor": float(est.running_scale_factor),
         "nu_over_sigma_eps": None,
         "delayed_weight_share": None,
         "grad_cos_last_step": None,

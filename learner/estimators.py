@@ -55,6 +55,7 @@ are measured.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from fractions import Fraction
@@ -88,6 +89,13 @@ elsewhere. A θ's results reach the learner in several batches, sorted by episod
 running baseline is the same for all of them, so over its batches each θ contributes
 Σ (R_i − b) σε_i, the estimate of the whole θ; with λ each batch's share would also carry
 −ν Σ (R_i − b), which no longer cancels within a batch and grows with the batch's lateness."""
+RUNNING_SCALES = ("batch", "running")
+"""How the running reference scales R̃_i − b: "batch" — by this batch's standard deviation (as the
+paper's reference); "running" — by the standard deviation of the same results the baseline
+averages (this batch and the RUNNING_BATCHES − 1 before it), so a θ's results carry one scale
+as well as one baseline whichever batch their episode's length put them in (a batch of a θ's
+short episodes has a smaller spread than one of its long episodes, and per-batch scaling would
+weigh the former's results up)."""
 COHORT_SCALES = ("batch", "within")
 """How the cohort reference scales R̃_i − R̃_cohort: "batch" — by the batch's standard deviation,
 the same as the paper's reference (between-θ spread included, which the centring then removes,
@@ -165,6 +173,9 @@ class Estimate:
     """Root mean square of R̃_i − reference over the used results, on the batch-standardized
     scale, before any cohort rescaling: ≈ 1 for the paper's reference, the within-θ share of the
     batch's spread for the cohort's (0 when all rewards are equal)."""
+    running_scale_factor: float = 1.0
+    """The batch's standard deviation over the running scale (--running-scale running): what its
+    standardized weights were multiplied by; 1.0 where the batch's own scale was used."""
     reference: str = "paper"
     """The reference this batch used (adaptive resolved to paper or running; "ranks" for es,
     "top-b" for ars)."""
@@ -235,7 +246,8 @@ def estimate(
     top_b: int | None = None,
     direction: str = "auto",
     cohort_scale: str = "batch",
-    history: tuple[float, int] = (0.0, 0),
+    running_scale: str = "batch",
+    history: tuple[float, int] | tuple[float, int, float] = (0.0, 0),
     current_nu: bool = False,
 ) -> Estimate:
     """Estimate ∇R(θ_u) from a batch of results with the given method (one of METHODS).
@@ -261,7 +273,9 @@ def estimate(
     evaluated on (the window's θ of `update`, published ahead of it), so they carry a ν too.
 
     `history` (the running reference) is (sum, count) of the shifted rewards of the results the
-    previous RUNNING_BATCHES − 1 updates used; the baseline is their mean with this batch's.
+    previous RUNNING_BATCHES − 1 updates used, or (sum, count, sum of squares); the baseline is
+    their mean with this batch's. `running_scale` (one of RUNNING_SCALES) is what R̃_i − b is
+    divided by: "running" needs the sum of squares (the spread of those results with this batch's).
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
@@ -271,9 +285,18 @@ def estimate(
         raise ValueError(f"unknown direction {direction!r}; expected one of {DIRECTIONS}")
     if cohort_scale not in COHORT_SCALES:
         raise ValueError(f"unknown cohort scale {cohort_scale!r}; expected one of {COHORT_SCALES}")
+    if running_scale not in RUNNING_SCALES:
+        raise ValueError(
+            f"unknown running scale {running_scale!r}; expected one of {RUNNING_SCALES}"
+        )
     history_sum, history_count = float(history[0]), int(history[1])
     if history_count < 0 or not np.isfinite(history_sum):
         raise ValueError(f"history must be a finite sum and a count >= 0, got {history}")
+    history_sq = float(history[2]) if len(history) > 2 else None
+    if history_sq is not None and not (np.isfinite(history_sq) and history_sq >= 0):
+        raise ValueError(f"history's sum of squares must be finite and >= 0, got {history}")
+    if running_scale == "running" and history_sq is None and history_count > 0:
+        raise ValueError("running_scale 'running' needs history as (sum, count, sum of squares)")
     theta_u = np.asarray(theta_u)
     if theta_u.ndim != 1 or theta_u.dtype != np.float32:
         raise ValueError(
@@ -377,6 +400,7 @@ def estimate(
 
     r_ref = 0.0
     r_ref_from_current = False
+    scale: float | None = None  # the running scale, when it replaces the batch's
     if method == "es":
         centered_n = centered_ranks(reward_n)
     elif zero_variance:
@@ -393,6 +417,11 @@ def estimate(
         if reference == "running":
             baseline = (history_sum + float(reward_n.sum())) / (history_count + n)
             r_ref = (baseline - reward_mean) / reward_std
+            if running_scale == "running":
+                sq = (history_sq or 0.0) + float(np.square(reward_n).sum())
+                spread = math.sqrt(max(sq / (history_count + n) - baseline * baseline, 0.0))
+                # the batch's own scale where the window has no spread (all rewards equal)
+                scale = spread if spread > 0 else reward_std
         elif reference == "cohort":
             # each θ_{u_i}'s results centred on their own mean: no contrast between cohorts
             groups, inverse, sizes = np.unique(update_n, return_inverse=True, return_counts=True)
@@ -406,6 +435,8 @@ def estimate(
     centered_rms = float(np.sqrt(np.mean(np.square(centered_n)))) if method != "es" else 1.0
     if reference == "cohort" and cohort_scale == "within" and centered_rms > 0:
         centered_n = centered_n / centered_rms
+    if scale is not None:  # one scale for all of a θ's batches, as one baseline
+        centered_n = centered_n * (reward_std / scale)
 
     if direction == "auto":
         direction = "epsilon" if reference == "running" else "lambda"
@@ -481,6 +512,7 @@ def estimate(
         lambda_sq_n=lambda_sq_n,
         lambda_dot_nu_n=lambda_dot_nu_n,
         centered_rms=centered_rms,
+        running_scale_factor=reward_std / scale if scale is not None else 1.0,
         reference="ranks" if method == "es" else reference,
         direction=direction,
         offsets_n=offset_n,

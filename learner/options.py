@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from dfd.learner.batcher import BEHIND_BATCHES, DEFAULT_MAX_STALENESS, ORDERS
-from dfd.learner.estimators import COHORT_SCALES, DIRECTIONS, REFERENCES
+from dfd.learner.estimators import COHORT_SCALES, DIRECTIONS, REFERENCES, RUNNING_SCALES
 from dfd.protocol.policy import INIT_SCHEMES
 
 METHODS = ("dfd", "fd", "es", "ars")
@@ -92,6 +92,10 @@ class LearnerOptions:
     """dfd/fd, the cohort reference: how a result's reward minus its θ's mean is scaled: batch
     (by the batch's standard deviation, as the paper's reference) or within (to unit root mean
     square over the batch: by the spread within θs, which the centring leaves)."""
+    running_scale: str = "batch"
+    """dfd/fd, the running reference: what a result's reward minus the running baseline is divided
+    by: batch (this batch's standard deviation, as the paper's reference) or running (the spread of
+    the results the baseline averages, so all of a θ's batches share one scale too)."""
     lr: float = 0.01
     """Learning rate of the optimizer."""
     lr_scale: str = "none"
@@ -323,6 +327,11 @@ class LearnerOptions:
             self.delayed_direction in DIRECTIONS,
             f"--delayed-direction must be one of {', '.join(DIRECTIONS)}, "
             f"not {self.delayed_direction!r}",
+        )
+        need(
+            self.running_scale in RUNNING_SCALES,
+            f"--running-scale must be one of {', '.join(RUNNING_SCALES)}, "
+            f"not {self.running_scale!r}",
         )
         need(
             self.cohort_scale in COHORT_SCALES,

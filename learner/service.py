@@ -217,9 +217,9 @@ class Learner:
                 behind_batches=o.behind_batches,
             )
         self.evals = EvalTracker()
-        # (sum, count) of the shifted rewards of the last batches, for --reference running;
-        # not checkpointed: a resumed run rebuilds it over its first RUNNING_BATCHES − 1 updates
-        self._running: deque[tuple[float, int]] = deque(maxlen=RUNNING_BATCHES - 1)
+        # (sum, count, sum of squares) of the shifted rewards of the last batches, for the running
+        # reference and its scale (checkpointed with the run's extra state)
+        self._running: deque[tuple[float, int, float]] = deque(maxlen=RUNNING_BATCHES - 1)
         # The staleness of the oldest result in each of the last updates: how far back in the θ
         # window the next replays are likely to reach (a replay state carries that much).
         self._stalest: deque[int] = deque(maxlen=STATE_WINDOW_UPDATES)
@@ -644,13 +644,21 @@ class Learner:
             top_b=self.opts.ars_top_b if self.opts.method == "ars" else None,
             direction=self.opts.delayed_direction,
             cohort_scale=self.opts.cohort_scale,
+            running_scale=self.opts.running_scale,
             history=(
-                math.fsum(t for t, _ in self._running),
-                sum(c for _, c in self._running),
+                math.fsum(t for t, _, _ in self._running),
+                sum(c for _, c, _ in self._running),
+                math.fsum(q for _, _, q in self._running),
             ),
             current_nu=ahead,
         )
-        self._running.append((est.reward_mean * est.used, est.used))
+        self._running.append(
+            (
+                est.reward_mean * est.used,
+                est.used,
+                est.used * (est.reward_std * est.reward_std + est.reward_mean * est.reward_mean),
+            )
+        )
         self._stalest.append(est.max_staleness)
         # Before θ_{u+1} enters the window, which evicts the θ of results max_staleness old.
         diagnostics = batch_diagnostics(
@@ -1142,7 +1150,13 @@ class Learner:
         self.eval_history = [tuple(x) for x in extra.get("eval_history", [])]
         self.results_by_worker = Counter(extra.get("results_by_worker", {}))
         self.staleness_by_worker = Counter(extra.get("staleness_by_worker", {}))
-        self._running.extend((float(t), int(c)) for t, c in extra.get("running_history", []))
+        # entries of (sum, count) from before the running scale hold no sum of squares: the
+        # history then rebuilds over the first RUNNING_BATCHES − 1 updates
+        self._running.extend(
+            (float(x[0]), int(x[1]), float(x[2]))
+            for x in extra.get("running_history", [])
+            if len(x) == 3
+        )
         self._staleness_used.extend(
             (float(t), int(c)) for t, c in extra.get("lookahead_staleness", [])
         )

@@ -750,6 +750,58 @@ def test_running_reference_matches_per_sample_reference(noise: NoiseTable) -> No
     assert est.r_ref == pytest.approx(0.0, abs=1e-12)
 
 
+def test_running_scale_divides_by_the_spread_of_the_window(noise: NoiseTable) -> None:
+    """--running-scale running: R_i − b over the standard deviation of the history's results
+    with this batch's (from their sums of squares), not over the batch's own; the weights are
+    the batch-scaled ones times running_scale_factor, and the direction is unchanged."""
+    d = 23
+    rng = np.random.default_rng(5)
+    thetas = theta_history(rng, d, updates=5, step=0.05)
+    results = perturbed_results(
+        rng, noise, thetas, list(rng.integers(0, 3, size=30)), lambda a: 2.0 * rng.normal() + 7.0
+    )
+    rewards = np.array([r.reward for r in results])
+    # 90 earlier results of mean 5 and standard deviation 6: a wider spread than the batch's
+    hist_n, hist_mean, hist_std = 90, 5.0, 6.0
+    history = (hist_mean * hist_n, hist_n, hist_n * (hist_std**2 + hist_mean**2))
+    kw = {"reference": "running", "direction": "epsilon", "history": history}
+    batch = run("dfd", results, thetas, noise, **kw)
+    window = run("dfd", results, thetas, noise, running_scale="running", **kw)
+    sq = history[2] + float(np.square(rewards).sum())
+    baseline = (history[0] + rewards.sum()) / (hist_n + rewards.size)
+    spread = np.sqrt(sq / (hist_n + rewards.size) - baseline**2)
+    assert window.running_scale_factor == pytest.approx(rewards.std() / spread, rel=1e-12)
+    assert batch.running_scale_factor == 1.0
+    assert window.running_scale_factor < 1.0  # the window is wider: smaller weights
+    np.testing.assert_allclose(window.weights_n, batch.weights_n * window.running_scale_factor)
+    # the step accumulates in float32
+    np.testing.assert_allclose(window.grad, batch.grad * window.running_scale_factor, rtol=1e-5)
+    # each weight is (R_i − b) / spread over ‖σε_i‖²
+    lam_sq = window.lambda_sq_n
+    np.testing.assert_allclose(window.weights_n * lam_sq, (rewards - baseline) / spread)
+    # without a history the window is this batch alone: the batch's scale
+    alone = run("dfd", results, thetas, noise, reference="running", running_scale="running")
+    assert alone.running_scale_factor == pytest.approx(1.0, rel=1e-12)
+    # other references ignore it; a history without sums of squares is an error, as is a name
+    paper = run("dfd", results, thetas, noise, reference="paper", running_scale="running")
+    assert paper.running_scale_factor == 1.0
+    with pytest.raises(ValueError, match="sum of squares"):
+        run("dfd", results, thetas, noise, reference="running", running_scale="running",
+            history=history[:2])  # fmt: skip
+    with pytest.raises(ValueError, match="sum of squares"):
+        run("dfd", results, thetas, noise, reference="running", history=(1.0, 2, -1.0))
+    with pytest.raises(ValueError, match="running scale"):
+        run("dfd", results, thetas, noise, reference="running", running_scale="pooled")
+
+
+def test_running_scale_option_is_checked() -> None:
+    from dfd.learner.options import LearnerOptions, OptionError
+
+    assert LearnerOptions(env="Hopper-v5", running_scale="running").validate()
+    with pytest.raises(OptionError, match="--running-scale must be one of batch, running"):
+        LearnerOptions(env="Hopper-v5", running_scale="window").validate()
+
+
 def test_running_reference_is_one_baseline_for_every_cohort(noise: NoiseTable) -> None:
     """The baseline comes from the history with this batch, not from this batch's mix of θs: a
     history far below the batch makes every weight positive, one far above every weight

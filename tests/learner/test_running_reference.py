@@ -79,3 +79,41 @@ def test_the_default_learner_uses_the_running_reference_and_epsilon_for_delayed_
         fields = lr.step()  # mostly current: the paper's reference either way
         assert not fields["running_reference"] and not fields["epsilon_direction"]
         assert lr.last_estimate.reference == "paper" and lr.last_estimate.direction == "lambda"
+
+
+def test_the_running_scale_is_the_spread_of_this_and_the_last_batches() -> None:
+    """--running-scale running: each update divides R_i − b by the standard deviation of the
+    rewards of this batch and the last RUNNING_BATCHES − 1 (its running_scale_factor is the
+    batch's own over it); a checkpoint keeps the sums, and one from before them (pairs of sum
+    and count) restores with an empty history instead of a wrong one."""
+    import dataclasses
+    import json
+
+    import numpy as np
+
+    opts = options("scale", batch_size=4, reference="running", running_scale="running",
+                   reward_shift=0.0)  # fmt: skip
+    lr = Learner.create(opts, 4, 1, 1000)
+    seen: list[list[float]] = []
+    for u in range(6):
+        rewards = [10.0 * u + (1 + u) * j for j in range(4)]  # spread grows with u
+        lr.ingest_records(None, batch(rewards, u, first_seed=100 * u), 0.0)
+        lr.step()
+        seen.append(rewards)
+        window = np.concatenate(seen[-RUNNING_BATCHES:])
+        est = lr.last_estimate
+        assert est.running_scale_factor == pytest.approx(np.std(rewards) / window.std())
+    assert lr.last_estimate.running_scale_factor < 1.0  # the window spans the climb
+
+    state = lr.to_state(1.0)
+    back = Learner.restore(lr.opts, state, 4, 1, 1000)
+    extra = json.loads(state.config)
+    extra["running_history"] = [x[:2] for x in extra["running_history"]]
+    old = Learner.restore(lr.opts, dataclasses.replace(state, config=json.dumps(extra)), 4, 1, 1000)
+    rewards = [70.0 + 2.0 * j for j in range(4)]
+    for learner in (lr, back, old):
+        learner.ingest_records(None, batch(rewards, 6, first_seed=700), 0.0)
+        learner.step()
+    assert back.last_estimate.running_scale_factor == lr.last_estimate.running_scale_factor
+    assert np.array_equal(back.theta, lr.theta)
+    assert old.last_estimate.running_scale_factor == pytest.approx(1.0)  # this batch alone
