@@ -98,6 +98,9 @@ class LearnerOptions:
     the results the baseline averages, so all of a θ's batches share one scale too)."""
     lr: float = 0.01
     """Learning rate of the optimizer."""
+    lr_warmup: int = 0
+    """Updates over which the step grows linearly to full size (update u takes (u + 1) / U of
+    it); 0: none, the paper's."""
     lr_scale: str = "none"
     """With --batch-size auto: none (--lr at every N) or sqrt (--lr × √(N / --batch-min))."""
     adam_beta1: float = 0.9
@@ -336,6 +339,12 @@ class LearnerOptions:
         need(
             self.cohort_scale in COHORT_SCALES,
             f"--cohort-scale must be one of {', '.join(COHORT_SCALES)}, not {self.cohort_scale!r}",
+        )
+        need(
+            isinstance(self.lr_warmup, int)
+            and not isinstance(self.lr_warmup, bool)
+            and self.lr_warmup >= 0,
+            f"--lr-warmup must be a whole number of updates >= 0, got {self.lr_warmup!r}",
         )
         need(
             self.lr_scale in LR_SCALES,

@@ -668,7 +668,7 @@ class Learner:
         if self.replaying:  # exact: workers recompute this θ, so it is the optimizer's
             target = published = self.theta = self._replay_step(est)
         else:
-            step = self.optimizer.step(est.grad)
+            step = self.optimizer.step(est.grad) * self._warmup()
             target = (self.theta_target.astype(np.float64) + step).astype(np.float32)
             published = target
             if ahead:
@@ -697,7 +697,7 @@ class Learner:
         self.last_estimate = est
         fields = {
             "batch_size": len(batch),
-            "lr": self.optimizer.lr,
+            "lr": self.optimizer.lr * self._warmup(self.update - 1),
             **diagnostics,
             "theta_lag_rms": 0.0
             if published is self.theta
@@ -708,6 +708,12 @@ class Learner:
         if self.opts.study:
             fields["delayed_count"] = est.delayed  # the study's n_d, 0 during the warm-up
         return fields
+
+    def _warmup(self, update: int | None = None) -> float:
+        """--lr-warmup's share of the step at `update` (default the current one)."""
+        u = self.update if update is None else update
+        w = self.opts.lr_warmup
+        return min(1.0, (u + 1) / w) if w > 0 else 1.0
 
     def _lookahead_factor(self, est: Estimate) -> float:
         """F of --lookahead for the θ about to be published: the number given, or for auto the
@@ -735,7 +741,7 @@ class Learner:
         if isinstance(opt, Adam):
             scalars = {
                 "optimizer": "adam",
-                "lr": opt.lr,
+                "lr": opt.lr * self._warmup(),
                 "beta1": opt.beta1,
                 "beta2": opt.beta2,
                 "eps": opt.eps,
@@ -746,7 +752,7 @@ class Learner:
         else:
             if getattr(opt, "momentum", 0.0) != 0.0:
                 raise ValueError("--theta-delta replay cannot replay SGD with momentum")
-            scalars, moments = {"optimizer": "sgd", "lr": opt.lr}, None
+            scalars, moments = {"optimizer": "sgd", "lr": opt.lr * self._warmup()}, None
         mean, std = self.obs_snapshot
         fields = {
             "incarnation": self.incarnation,
