@@ -23,8 +23,14 @@ def feed(lr: Learner, u: int) -> None:
     lr.ingest_records(None, ResultColumns.from_results(rows), 0.0)
 
 
-def test_the_step_grows_to_its_full_size_over_the_warmup() -> None:
-    warm, plain = learner(lr_warmup=4), learner()
+@pytest.mark.parametrize("theta_delta", ["sign", "replay"])
+def test_the_step_grows_to_its_full_size_over_the_warmup(theta_delta: str) -> None:
+    """Also where workers replay the step (--theta-delta replay): the learner's θ is then the
+    replayed one, so the warmed-up rate must be in what is replayed."""
+    every = 25 if theta_delta == "replay" else 1
+    warm = learner(lr_warmup=4, theta_delta=theta_delta, keyframe_every=every)
+    plain = learner(theta_delta=theta_delta, keyframe_every=every)
+    assert warm.replaying == (theta_delta == "replay")
     start = plain.theta.copy()
     assert np.array_equal(warm.theta, start)
     feed(warm, 0), feed(plain, 0)

@@ -79,7 +79,14 @@ def _state(query) -> object:
 
 @pytest.mark.parametrize(
     ("method", "kw"),
-    [("dfd", {}), ("dfd", {"reference": "cohort"}), ("fd", {}), ("es", {}), ("ars", {})],
+    [
+        ("dfd", {}),
+        ("dfd", {"reference": "cohort"}),
+        ("dfd", {"lr_warmup": 20}),
+        ("fd", {}),
+        ("es", {}),
+        ("ars", {}),
+    ],
 )
 def test_replays_reconstruct_the_learners_theta_bit_for_bit(tmp_path, method, kw) -> None:
     learner = Learner.create(_opts(tmp_path, method=method, **kw), OBS_DIM, ACT_DIM, MAX_STEPS)
