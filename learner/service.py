@@ -631,6 +631,7 @@ class Learner:
         # With --lookahead the published θ runs ahead of the optimizer's, which stays the point
         # every λ_i is measured from; without, the published θ is it (up to sign deltas' lag).
         reference = self.theta_target if ahead else self.theta
+        warm = self._warmup()
         est = estimate(
             self.opts.method,
             batch,
@@ -668,7 +669,9 @@ class Learner:
         if self.replaying:  # exact: workers recompute this θ, so it is the optimizer's
             target = published = self.theta = self._replay_step(est)
         else:
-            step = self.optimizer.step(est.grad) * self._warmup()
+            step = self.optimizer.step(est.grad)
+            if warm != 1.0:
+                step = step * warm
             target = (self.theta_target.astype(np.float64) + step).astype(np.float32)
             published = target
             if ahead:
@@ -697,7 +700,7 @@ class Learner:
         self.last_estimate = est
         fields = {
             "batch_size": len(batch),
-            "lr": self.optimizer.lr * self._warmup(self.update - 1),
+            "lr": self.optimizer.lr * warm,
             **diagnostics,
             "theta_lag_rms": 0.0
             if published is self.theta
@@ -709,11 +712,10 @@ class Learner:
             fields["delayed_count"] = est.delayed  # the study's n_d, 0 during the warm-up
         return fields
 
-    def _warmup(self, update: int | None = None) -> float:
-        """--lr-warmup's share of the step at `update` (default the current one)."""
-        u = self.update if update is None else update
+    def _warmup(self) -> float:
+        """--lr-warmup's share of this update's step."""
         w = self.opts.lr_warmup
-        return min(1.0, (u + 1) / w) if w > 0 else 1.0
+        return min(1.0, (self.update + 1) / w) if w > 0 else 1.0
 
     def _lookahead_factor(self, est: Estimate) -> float:
         """F of --lookahead for the θ about to be published: the number given, or for auto the
