@@ -9,8 +9,10 @@ updates and timesteps until it first reaches the plateau's low edge (the early p
 and timesteps spent with it inside [low, high) (the plateau; Hopper-v5's "dive forward" policies
 score ~200-300 there), the update and timesteps where it first reaches --leave, and the run
 medians over the plateau's updates of the diagnostics that tell its mechanism apart: staleness,
-‖ν‖ / ‖σε‖, cos(g, last step), the centred rewards' RMS, the running scale factor, the batch's
-mean episode length. A cell's line is the median over its seeds; --runs prints each seed too.
+‖ν‖ / ‖σε‖, cos(g, last step), cos(g, last g), the cosines of --split-diagnostics (two random
+halves of the batch; its current and delayed parts), the centred rewards' RMS, the running
+scale factor, the batch's mean episode length. A cell's line is the median over its seeds;
+--runs prints each seed too.
 """
 
 from __future__ import annotations
@@ -24,6 +26,9 @@ DIAGNOSTICS = (
     ("mean_staleness", "staleness"),
     ("nu_over_sigma_eps", "nu/sig"),
     ("grad_cos_last_step", "cos"),
+    ("grad_cos_prev", "cos_prev"),
+    ("split_half_cos", "split"),
+    ("current_delayed_cos", "cur_del"),
     ("centered_rms", "c_rms"),
     ("running_scale_factor", "scale_f"),
     ("batch_length_mean", "length"),

@@ -86,6 +86,7 @@ def serve(
     study_delayed_fraction: Annotated[
         float, _opt("study_delayed_fraction")
     ] = _D.study_delayed_fraction,
+    split_diagnostics: Annotated[bool, _opt("split_diagnostics")] = _D.split_diagnostics,
     policy: Annotated[str, _opt("policy")] = _D.policy,
     hidden: Annotated[str, _opt("hidden")] = ",".join(map(str, _D.hidden)),
     init: Annotated[str, _opt("init")] = _D.init,
@@ -175,6 +176,7 @@ def simulate(
     study_delayed_fraction: Annotated[
         float, _opt("study_delayed_fraction")
     ] = _D.study_delayed_fraction,
+    split_diagnostics: Annotated[bool, _opt("split_diagnostics")] = _D.split_diagnostics,
     policy: Annotated[str, _opt("policy")] = _D.policy,
     hidden: Annotated[str, _opt("hidden")] = ",".join(map(str, _D.hidden)),
     init: Annotated[str, _opt("init")] = _D.init,

@@ -22,7 +22,11 @@ discussion of systems that collect results faster than they update):
   θ_u − θ_{u_i} is next to a perturbation σε (‖ε‖ ≈ √d);
 - ``delayed_weight_share``: Σ|w_i| over delayed results ÷ Σ|w_i|, their share of the estimate;
 - ``grad_cos_last_step``: cosine between the estimate and the last step θ_u − θ_{u−1}; a mean
-  below zero over many updates means the batches keep pulling θ back where it came from.
+  below zero over many updates means the batches keep pulling θ back where it came from;
+- ``grad_cos_prev``: cosine between this estimate and the last one (the service keeps it): near 0
+  when consecutive batches point nowhere in common, which :func:`split_diagnostics` tells apart
+  from a batch that is all noise (``split_half_cos``) and from delayed results that point
+  elsewhere than the current ones (``current_delayed_cos``).
 
 Pure functions over numpy arrays; None where a figure is undefined (no delayed result, constant
 rewards, the first update).
@@ -35,7 +39,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from dfd.learner.batcher import ThetaWindow
-from dfd.learner.estimators import Estimate
+from dfd.learner.estimators import Estimate, NoiseSource
 from dfd.protocol.records import Result, ResultColumns
 
 
@@ -104,4 +108,73 @@ def batch_diagnostics(
         denom = float(np.linalg.norm(step) * np.linalg.norm(est.grad))
         if denom > 0:
             out["grad_cos_last_step"] = float(step @ est.grad / denom)
+    return out
+
+
+def result_contributions(
+    est: Estimate,
+    update_n: np.ndarray,
+    noise: NoiseSource,
+    sigma: float,
+    theta_u: np.ndarray,
+    window: ThetaWindow,
+) -> np.ndarray:
+    """(used, d) float64: each used result's term c_i of the estimate, grad = Σ_i c_i / used.
+
+    c_i = σ s_i w_i ε_i − w_i ν_{u_i}, the ν term only for the θs whose offset entered the step
+    (est.nu_updates); `update_n` is the used results' u_i in the order of est's arrays."""
+    d = est.grad.shape[0]
+    offsets, coefs, nu_updates, _, _ = est.linear_form(sigma)
+    update_n = np.asarray(update_n, dtype=np.int64)
+    if update_n.shape != offsets.shape:
+        raise ValueError(f"{update_n.size} updates for {offsets.size} used results")
+    out = np.empty((offsets.size, d))
+    for i, o in enumerate(offsets.tolist()):
+        out[i] = coefs[i] * noise.get(int(o), d).astype(np.float64)
+    ref = np.asarray(theta_u, dtype=np.float64)
+    for u_k in nu_updates.tolist():
+        members = update_n == u_k
+        nu = ref - window.get(int(u_k)).astype(np.float64)
+        out[members] -= est.weights_n[members, None] * nu
+    return out
+
+
+def _cos(a: np.ndarray, b: np.ndarray) -> float | None:
+    denom = float(np.linalg.norm(a) * np.linalg.norm(b))
+    return float(a @ b / denom) if denom > 0 else None
+
+
+def split_diagnostics(
+    batch: Sequence[Result],
+    est: Estimate,
+    window: ThetaWindow,
+    update: int,
+    noise: NoiseSource,
+    sigma: float,
+    theta_u: np.ndarray | None = None,
+) -> dict[str, float | None]:
+    """How much of a batch's estimate is signal (--split-diagnostics; dfd, fd and es):
+
+    - ``split_half_cos``: cosine between the estimates of two halves of the used results (a
+      random split, seeded by the update), each term weighted as in the whole batch. With
+      independent results it is ‖s‖² / (‖s‖² + ‖noise of a half‖²): near 0 when the batch is
+      all noise, whatever the direction of the last step;
+    - ``current_delayed_cos``: cosine between the current results' part and the delayed ones'
+      (dfd, both present): whether the delayed results point where the current ones do.
+    """
+    out: dict[str, float | None] = {"split_half_cos": None, "current_delayed_cos": None}
+    if est.method not in ("dfd", "fd", "es") or est.used < 2:
+        return out
+    columns = ResultColumns.from_results(batch)
+    update_n = columns.update_n
+    if est.method != "dfd":
+        update_n = update_n[update_n == update]
+    ref = window.get(update) if theta_u is None else theta_u
+    c = result_contributions(est, update_n, noise, sigma, ref, window)
+    perm = np.random.default_rng(update).permutation(est.used)
+    half = est.used // 2
+    out["split_half_cos"] = _cos(c[perm[:half]].sum(0), c[perm[half:]].sum(0))
+    cur = update_n == update
+    if est.method == "dfd" and cur.any() and not cur.all():
+        out["current_delayed_cos"] = _cos(c[cur].sum(0), c[~cur].sum(0))
     return out

@@ -125,6 +125,10 @@ class LearnerOptions:
     the rest of θ_u; results of an older θ are discarded. 0: off."""
     study_delayed_fraction: float = 0.0
     """With --study-delay K: the share P of each batch delayed by exactly K updates, 0 to 1."""
+    split_diagnostics: bool = False
+    """Per update, also the cosine between the estimates of two random halves of the batch
+    (split_half_cos: how much of it is signal) and between its current and delayed results'
+    parts (current_delayed_cos); costs a second pass over the batch's noise rows."""
     policy: str = "auto"
     """Policy: gaussian-mlp (the paper's), mlp (deterministic), linear (ARS-style) or auto: mlp
     with --batch-size auto, gaussian-mlp with a number, linear for ars."""

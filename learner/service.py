@@ -58,7 +58,7 @@ from dfd.learner.batcher import (
     auto_batch_size,
     study_rng,
 )
-from dfd.learner.diagnostics import batch_diagnostics
+from dfd.learner.diagnostics import batch_diagnostics, split_diagnostics
 from dfd.learner.display import Progress
 from dfd.learner.estimators import RUNNING_BATCHES, Estimate, estimate
 from dfd.learner.figures import fmt_count, fmt_return, fmt_sig
@@ -665,6 +665,18 @@ class Learner:
         diagnostics = batch_diagnostics(
             batch, est, self.window, self.update, self.opts.sigma, theta_u=reference
         )
+        prev = self.last_estimate
+        diagnostics["grad_cos_prev"] = None
+        if prev is not None and prev.update == self.update - 1:
+            denom = prev.grad_norm * est.grad_norm
+            if denom > 0:
+                diagnostics["grad_cos_prev"] = float(prev.grad @ est.grad / denom)
+        if self.opts.split_diagnostics:
+            diagnostics.update(
+                split_diagnostics(
+                    batch, est, self.window, self.update, self.noise, self.opts.sigma, reference
+                )
+            )
         factor = 0.0
         if self.replaying:  # exact: workers recompute this θ, so it is the optimizer's
             target = published = self.theta = self._replay_step(est)
