@@ -11,8 +11,9 @@ score ~200-300 there), the update and timesteps where it first reaches --leave, 
 medians over the plateau's updates of the diagnostics that tell its mechanism apart: staleness,
 ‖ν‖ / ‖σε‖, cos(g, last step), cos(g, last g), the cosines of --split-diagnostics (two random
 halves of the batch; its current and delayed parts), the centred rewards' RMS, the running
-scale factor, the batch's mean episode length. A cell's line is the median over its seeds;
---runs prints each seed too.
+scale factor, the batch's mean episode length; and the gradient noise scale B = tr Σ / ‖G‖² on
+the plateau and from --leave on (from --split-diagnostics' estimates, summed over the updates).
+A cell's line is the median over its seeds; --runs prints each seed too.
 """
 
 from __future__ import annotations
@@ -66,7 +67,18 @@ def phases(run: Path, low: float, high: float, leave: float) -> dict | None:
     for key, _ in DIAGNOSTICS:
         vals = [rows[i][key] for i in plateau if rows[i].get(key) is not None]
         fig[key] = statistics.median(vals) if vals else None
+    climb = [i for i, b in enumerate(smooth) if out_i is not None and i >= out_i]
+    fig["noise_scale_plateau"] = noise_scale([rows[i] for i in plateau])
+    fig["noise_scale_climb"] = noise_scale([rows[i] for i in climb])
     return fig
+
+
+def noise_scale(rows: list[dict]) -> float | None:
+    """B = Σ tr Σ / Σ ‖G‖² over the rows (--split-diagnostics' estimates; sums before the ratio,
+    as one batch's ‖G‖² estimate can be near 0 or below); None without them or a sum ≤ 0."""
+    have = [r for r in rows if r.get("grad_sq_est") is not None]
+    g2 = sum(r["grad_sq_est"] for r in have)
+    return sum(r["grad_noise_trace"] for r in have) / g2 if have and g2 > 0 else None
 
 
 def fmt(x: object, nd: int = 2) -> str:
@@ -98,11 +110,12 @@ def main() -> None:
     if not low < high:
         ap.error("--plateau must be LOW,HIGH with LOW < HIGH")
     cols = ["early upd", "early M", "plat upd", "plat M", "leave upd", "leave M"]
-    cols += [name for _, name in DIAGNOSTICS]
+    cols += [name for _, name in DIAGNOSTICS] + ["B plat", "B climb"]
     print("| cell | seeds | " + " | ".join(cols) + " |")
     print("|---" * (len(cols) + 2) + "|")
     keys = ["early_updates", "early_msteps", "plateau_updates", "plateau_msteps"]
     keys += ["leave_update", "leave_msteps"] + [k for k, _ in DIAGNOSTICS]
+    keys += ["noise_scale_plateau", "noise_scale_climb"]
     for cell in a.cells:
         runs = sorted(p for p in cell.glob("s*") if p.is_dir()) or [cell]
         figs = [(r, phases(r, low, high, a.leave)) for r in runs]
@@ -114,7 +127,7 @@ def main() -> None:
             for r, f in figs:
                 print(f"| {r} | 1 | " + " | ".join(fmt(f[k]) for k in keys) + " |")
         med = {k: median_or_none([f[k] for _, f in figs]) for k in keys[:6]}
-        for k, _ in DIAGNOSTICS:  # over the seeds that had a plateau
+        for k in keys[6:]:  # over the seeds that had a plateau (a climb)
             have = [f[k] for _, f in figs if f[k] is not None]
             med[k] = statistics.median(have) if have else None
         print(f"| {cell} | {len(figs)} | " + " | ".join(fmt(med[k]) for k in keys) + " |")

@@ -160,9 +160,20 @@ def split_diagnostics(
       independent results it is ‖s‖² / (‖s‖² + ‖noise of a half‖²): near 0 when the batch is
       all noise, whatever the direction of the last step;
     - ``current_delayed_cos``: cosine between the current results' part and the delayed ones'
-      (dfd, both present): whether the delayed results point where the current ones do.
+      (dfd, both present): whether the delayed results point where the current ones do;
+    - ``grad_sq_est`` and ``grad_noise_trace``: with g_A, g_B the two halves' mean terms (h
+      results each), g_A · g_B and h ‖g_A − g_B‖² / 2, unbiased for ‖G‖² and tr Σ when the terms
+      are independent draws of mean G and covariance Σ. Their ratio, summed over updates before
+      dividing, is the gradient noise scale B = tr Σ / ‖G‖² (McCandlish et al. 2018, "An
+      Empirical Model of Large-Batch Training"): the batch size past which more results per
+      update buy little more progress per update.
     """
-    out: dict[str, float | None] = {"split_half_cos": None, "current_delayed_cos": None}
+    out: dict[str, float | None] = {
+        "split_half_cos": None,
+        "current_delayed_cos": None,
+        "grad_sq_est": None,
+        "grad_noise_trace": None,
+    }
     if est.method not in ("dfd", "fd", "es") or est.used < 2:
         return out
     columns = ResultColumns.from_results(batch)
@@ -173,7 +184,11 @@ def split_diagnostics(
     c = result_contributions(est, update_n, noise, sigma, ref, window)
     perm = np.random.default_rng(update).permutation(est.used)
     half = est.used // 2
-    out["split_half_cos"] = _cos(c[perm[:half]].sum(0), c[perm[half:]].sum(0))
+    a, b = c[perm[:half]].sum(0), c[perm[half : 2 * half]].sum(0)  # an odd one out sits out
+    out["split_half_cos"] = _cos(a, b)
+    a, b = a / half, b / half
+    out["grad_sq_est"] = float(a @ b)
+    out["grad_noise_trace"] = float(half * np.square(a - b).sum() / 2)
     cur = update_n == update
     if est.method == "dfd" and cur.any() and not cur.all():
         out["current_delayed_cos"] = _cos(c[cur].sum(0), c[~cur].sum(0))

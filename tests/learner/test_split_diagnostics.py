@@ -94,6 +94,29 @@ def test_halves_agree_when_the_batch_is_signal_and_not_when_it_is_noise(noise) -
                    sigma=SIGMA)  # fmt: skip
     out = split_diagnostics(batch, est, window, 4, noise, SIGMA)
     assert abs(out["split_half_cos"]) < 0.15  # ~N(0, 1/√2000): 0.15 is 6.7 of its sd
+    # no signal: ‖G‖² estimated near 0 against the noise, so the noise scale is huge
+    assert abs(out["grad_sq_est"]) < 0.15 * out["grad_noise_trace"] / 40
+
+
+@pytest.mark.parametrize("n", [40, 41])
+def test_the_estimate_is_signal_plus_noise_over_n(noise, n) -> None:
+    """With halves a, b of h results each and g = (a + b) / 2: ‖g‖² = a·b + h‖a − b‖²/2 / (2h),
+    i.e. grad_sq_est + grad_noise_trace / 2h; an odd result out sits out of both halves."""
+    thetas, batch, a = batch_of(noise, d=30, n=n, staleness=(0, 1, 2))
+    window = window_of(thetas)
+    est = estimate("dfd", batch, theta_u=thetas[-1], update=4, window=window, noise=noise,
+                   sigma=SIGMA)  # fmt: skip
+    out = split_diagnostics(batch, est, window, 4, noise, SIGMA)
+    h = n // 2
+    update_n = np.array([r.update for r in batch])
+    terms = result_contributions(est, update_n, noise, SIGMA, thetas[-1], window)
+    perm = np.random.default_rng(4).permutation(n)
+    g_halves = terms[perm[: 2 * h]].mean(0)
+    want = float(g_halves @ g_halves)
+    assert out["grad_sq_est"] + out["grad_noise_trace"] / (2 * h) == pytest.approx(want)
+    if n % 2 == 0:
+        assert want == pytest.approx(float(est.grad @ est.grad))
+    assert out["grad_noise_trace"] > 0
 
 
 def test_current_and_delayed_parts_point_the_same_way_on_one_slope(noise) -> None:
@@ -152,6 +175,7 @@ def test_the_learner_reports_them_only_when_asked() -> None:
         assert -1.0 <= row["grad_cos_prev"] <= 1.0
         assert -1.0 <= row["split_half_cos"] <= 1.0
         assert -1.0 <= row["current_delayed_cos"] <= 1.0
+        assert row["grad_noise_trace"] >= 0 and row["grad_sq_est"] is not None
     # grad_cos_prev is the cosine of the consecutive estimates the learner made
     g_prev = None
     again = learner()
