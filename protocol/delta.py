@@ -357,8 +357,10 @@ class ThetaFollower:
             self.gaps += 1
             self.keyframe_wanted = True
         self._buffer[(msg.incarnation, msg.base_update)] = msg
-        if len(self._buffer) > self.max_buffered:
-            del self._buffer[min(self._buffer, key=lambda k: k[1])]
+        while len(self._buffer) > self.max_buffered:
+            # other learners' deltas go first, then the oldest of this one's
+            inc = msg.incarnation
+            del self._buffer[min(self._buffer, key=lambda k: (k[0] == inc, k[1]))]
         return Outcome.BUFFERED
 
     def _apply(self, delta: ThetaDelta) -> Outcome:

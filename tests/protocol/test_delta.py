@@ -391,6 +391,22 @@ def test_follower_buffer_is_bounded_to_the_newest() -> None:
     assert f.current.update == 10 and f.current.theta.tobytes() == thetas[9].theta.tobytes()
 
 
+def test_follower_buffer_evicts_another_learners_deltas_first() -> None:
+    """A restarted learner numbers its updates from where its checkpoint was, often below the
+    old one's: a full buffer drops the old incarnation's deltas, not the new one's lower ones."""
+    start, data, thetas = _stream(6)
+    f = ThetaFollower(max_buffered=3)
+    old = msgpack.unpackb(data[0])
+    for base in (40, 41, 42):  # the old learner's deltas, far ahead in update numbers
+        fields = list(old)
+        fields[1], fields[2] = INC - 1, base
+        f.feed(decode_delta(msgpack.packb(fields)))
+    for b in data[2:5]:  # this learner's 2→3, 3→4, 4→5, each arriving into a full buffer
+        assert f.feed(decode_delta(b)) is Outcome.BUFFERED
+    assert f.feed(thetas[1]) is Outcome.ADVANCED  # keyframe at 2: all three of its deltas apply
+    assert f.current.update == 5 and f.current.theta.tobytes() == thetas[4].theta.tobytes()
+
+
 def test_digest_is_blake2b_of_the_little_endian_floats() -> None:
     theta = np.arange(3, dtype=np.float32)
     mean, std = np.zeros(1, np.float32), np.ones(1, np.float32)
