@@ -55,7 +55,7 @@ from dfd.learner.service import (
     _env_facts,
     write_summary,
 )
-from dfd.learner.state import save_state
+from dfd.learner.state import load_state, save_state
 from dfd.protocol.codec import ThetaMessage
 from dfd.protocol.noise import NoiseTable
 from dfd.protocol.policy import PolicySpec
@@ -132,6 +132,10 @@ class SimOptions:
     """Virtual durations; None: measured on this machine when the run starts (`calibrate`)."""
     max_virtual_s: float = float("inf")
     """Stop when virtual time passes this, budget or not."""
+    start_from: Path | None = None
+    """A checkpoint to continue from (a run directory's checkpoint.npz, real or simulated): θ,
+    the optimizer, the normalizer, the θ window, pending results and the budget spent, as
+    --resume restores them, on this cluster of fresh workers. None: θ_0."""
 
     @property
     def k(self) -> int:
@@ -247,9 +251,17 @@ class VirtualCluster:
         self.cost = cost
         lo = opts.learner
         obs_dim, act_dim, max_steps = _env_facts(lo.env)
-        self.learner = Learner.create(lo, obs_dim, act_dim, max_steps)
-        self.learner.incarnation = 1  # a fixed incarnation keeps the run deterministic
-        self.learner.run_config = dataclasses.replace(self.learner.run_config, incarnation=1)
+        incarnation = 1  # a fixed incarnation keeps the run deterministic
+        if opts.start_from is None:
+            self.learner = Learner.create(lo, obs_dim, act_dim, max_steps)
+        else:
+            state = load_state(opts.start_from)
+            self.learner = Learner.restore(lo, state, obs_dim, act_dim, max_steps)
+            incarnation = 2 if state.incarnation == 1 else 1  # not the learner it continues
+        self.learner.incarnation = incarnation
+        self.learner.run_config = dataclasses.replace(
+            self.learner.run_config, incarnation=incarnation
+        )
         rng = np.random.default_rng(np.random.SeedSequence(lo.seed, spawn_key=(7,)))
         z = rng.standard_normal(opts.workers)
         k = opts.k
@@ -461,6 +473,8 @@ def sim_toml(opts: SimOptions, cost: CostModel) -> str:
         + ", ".join(f'"{k}" = {v!r}' for k, v in sorted(cost.step_s_by_k.items()))
         + " }",
     ]
+    if opts.start_from is not None:
+        lines.append(f"sim-start-from = {json.dumps(str(opts.start_from))}")
     return "\n".join(lines) + "\n"
 
 

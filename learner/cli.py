@@ -142,7 +142,15 @@ def serve(
     raise typer.Exit(run_service(opts))
 
 
-_SIM_ONLY = ("workers", "speed_spread", "latency_ms", "cost", "calibrate", "max_virtual_s")
+_SIM_ONLY = (
+    "workers",
+    "speed_spread",
+    "latency_ms",
+    "cost",
+    "calibrate",
+    "max_virtual_s",
+    "start_from",
+)
 """`simulate`'s own options; every other one of its options is a LearnerOptions field."""
 
 
@@ -212,6 +220,13 @@ def simulate(
     max_virtual_s: Annotated[
         float, typer.Option(help="Stop at this virtual time even if budget remains.")
     ] = float("inf"),
+    start_from: Annotated[
+        Path | None,
+        typer.Option(
+            help="Continue from this checkpoint (a run directory's checkpoint.npz): its θ, "
+            "optimizer, normalizer and budget spent, on this cluster of fresh workers."
+        ),
+    ] = None,
 ) -> None:
     """Train on a virtual-time cluster: W simulated workers × K envs, the real learner and envs.
 
@@ -238,7 +253,12 @@ def simulate(
     from dfd.lab.sim import calibrate as measure
     from dfd.lab.sim import simulate as run_sim
 
-    sim = SimOptions(learner=opts, workers=workers, envs_per_worker=envs_per_worker)
+    sim = SimOptions(
+        learner=opts, workers=workers, envs_per_worker=envs_per_worker, start_from=start_from
+    )
+    if start_from is not None and not start_from.is_file():
+        typer.echo(f"dfd-learner: error: --start-from {start_from}: no such file", err=True)
+        raise typer.Exit(2)
     extra = {"latency_s": latency_ms / 1e3, "speed_spread": speed_spread}
     if calibrate:
         typer.echo(json.dumps(measure(sim, ks=(1, 2, 4, 8, 16, 32), **extra).to_dict(), indent=2))
@@ -252,8 +272,13 @@ def simulate(
     else:
         model = measure(sim, **extra)
     from dfd.learner.service import describe_final_eval, log_final_eval
+    from dfd.learner.state import StateError
 
-    summary = run_sim(dataclasses.replace(sim, cost=model))
+    try:
+        summary = run_sim(dataclasses.replace(sim, cost=model))
+    except StateError as exc:
+        typer.echo(f"dfd-learner: error: --start-from {start_from}: {exc}", err=True)
+        raise typer.Exit(2) from None
     log_final_eval(summary)
     typer.echo(
         f"{fmt_count(summary['updates'])} updates, {fmt_count(summary['timesteps'])} timesteps "

@@ -308,3 +308,45 @@ def test_simulate_runs_the_delayed_data_study(tmp_path: Path) -> None:
     }
     assert logged == {(u, m) for u, _t, m in history}
     assert any("timesteps" not in r and not r.get("final") for r in _rows(run))
+
+
+def test_a_run_continues_from_a_checkpoint_on_another_cluster(tmp_path: Path) -> None:
+    """--start-from: θ, optimizer and budget spent from the checkpoint, fresh workers; the same
+    checkpoint and options give the same continuation."""
+    first = SimOptions(learner=_opts(tmp_path, "first"), workers=3, envs_per_worker=4)
+    done = VirtualCluster(first, _cost()).run(tmp_path / "first")
+    ckpt = tmp_path / "first" / "checkpoint.npz"
+    before = load_state(ckpt)
+    rows = []
+    for name in ("then", "again"):
+        lo = _opts(tmp_path, name, total_timesteps=12_000)
+        cont = SimOptions(learner=lo, workers=5, envs_per_worker=4, start_from=ckpt)
+        cluster = VirtualCluster(cont, _cost())
+        # before any step it holds the checkpoint's θ and counts its budget as spent
+        assert (cluster.learner.theta == before.theta).all()
+        assert cluster.learner.update == before.update == done["updates"]
+        summary = cluster.run(tmp_path / name)
+        rows.append(_rows(tmp_path / name))
+    updates = [r["update"] for r in rows[0] if "timesteps" in r]
+    assert updates[0] == before.update + 1  # the row of the first update after the checkpoint
+    # counted from the checkpoint's budget on (its pending results may make the first batch)
+    assert min(r["timesteps"] for r in rows[0] if "timesteps" in r) >= before.timesteps
+    assert summary["sim"]["workers"] == 5 and summary["timesteps"] >= 12_000
+    assert rows[0] == rows[1]
+    assert "sim-start-from" in (tmp_path / "then" / "config.toml").read_text()
+
+
+def test_start_from_a_file_that_is_not_a_checkpoint_is_a_clear_error(tmp_path: Path) -> None:
+    cost = tmp_path / "cost.json"
+    cost.write_text(json.dumps(_cost().to_dict()))
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"not a checkpoint")
+    for path, says in ((tmp_path / "none.npz", "no such file"), (junk, "--start-from")):
+        proc = subprocess.run(
+            [sys.executable, "-m", "dfd.learner", "simulate", "--env", ENV, "--workers", "2",
+             "--noise-size", str(NOISE), "--cost", str(cost), "--hidden", "8",
+             "--run-dir", str(tmp_path / "x"), "--start-from", str(path)],
+            capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+        assert proc.returncode == 2, proc.stderr[-2000:]
+        assert says in proc.stderr and "Traceback" not in proc.stderr
