@@ -9,10 +9,11 @@ updates and timesteps until it first reaches the plateau's low edge (the early p
 and timesteps spent with it inside [low, high) (the plateau; Hopper-v5's "dive forward" policies
 score ~200-300 there), the update and timesteps where it first reaches --leave, and the run
 medians over the plateau's updates of the diagnostics that tell its mechanism apart: staleness,
-‖ν‖ / ‖σε‖, cos(g, last step), cos(g, last g), the cosines of --split-diagnostics (two random
-halves of the batch; its current and delayed parts), the centred rewards' RMS, the running
-scale factor, the batch's mean episode length; and the gradient noise scale B = tr Σ / ‖G‖² on
-the plateau and from --leave on (from --split-diagnostics' estimates, summed over the updates).
+‖ν‖ / ‖σε‖, cos(g, last step), and as plateau means cos(g, last g) and the cosines of
+--split-diagnostics (two random halves of the batch; its current and delayed parts), the
+centred rewards' RMS, the running scale factor, the batch's mean episode length; and the
+gradient noise scale B = tr Σ / ‖G‖² on the plateau and from --leave on (from
+--split-diagnostics' estimates, summed over the updates).
 A cell's line is the median over its seeds; --runs prints each seed too.
 """
 
@@ -34,6 +35,9 @@ DIAGNOSTICS = (
     ("running_scale_factor", "scale_f"),
     ("batch_length_mean", "length"),
 )
+MEANS = ("grad_cos_prev", "split_half_cos", "current_delayed_cos")
+"""Cosines of a few thousandths, symmetric noise around them: the plateau's mean, not median,
+printed to three decimals."""
 SMOOTH = 5
 
 
@@ -66,7 +70,8 @@ def phases(run: Path, low: float, high: float, leave: float) -> dict | None:
     }
     for key, _ in DIAGNOSTICS:
         vals = [rows[i][key] for i in plateau if rows[i].get(key) is not None]
-        fig[key] = statistics.median(vals) if vals else None
+        average = statistics.fmean if key in MEANS else statistics.median
+        fig[key] = average(vals) if vals else None
     climb = [i for i, b in enumerate(smooth) if out_i is not None and i >= out_i]
     fig["noise_scale_plateau"] = noise_scale([rows[i] for i in plateau])
     fig["noise_scale_climb"] = noise_scale([rows[i] for i in climb])
@@ -82,6 +87,8 @@ def noise_scale(rows: list[dict]) -> float | None:
 
 
 def fmt(x: object, nd: int = 2) -> str:
+    if isinstance(x, tuple):  # (key, value)
+        return fmt(x[1], 3 if x[0] in MEANS else 2)
     if x is None:
         return "-"
     if isinstance(x, float):
@@ -125,12 +132,12 @@ def main() -> None:
             continue
         if a.runs:
             for r, f in figs:
-                print(f"| {r} | 1 | " + " | ".join(fmt(f[k]) for k in keys) + " |")
+                print(f"| {r} | 1 | " + " | ".join(fmt((k, f[k])) for k in keys) + " |")
         med = {k: median_or_none([f[k] for _, f in figs]) for k in keys[:6]}
         for k in keys[6:]:  # over the seeds that had a plateau (a climb)
             have = [f[k] for _, f in figs if f[k] is not None]
             med[k] = statistics.median(have) if have else None
-        print(f"| {cell} | {len(figs)} | " + " | ".join(fmt(med[k]) for k in keys) + " |")
+        print(f"| {cell} | {len(figs)} | " + " | ".join(fmt((k, med[k])) for k in keys) + " |")
 
 
 if __name__ == "__main__":
