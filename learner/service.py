@@ -1141,7 +1141,21 @@ class Learner:
             wall_s_before=state.wall_s,
             rng=rng,
         )
+        # Adam's moments and step count come from the checkpoint, its settings from the options:
+        # a run resumed (or continued on another cluster) with another --lr or --adam-beta1
+        # takes them (with --lr-scale sqrt the fleet's first report rescales the lr, as always)
+        lr, beta1 = self.optimizer.lr, getattr(self.optimizer, "beta1", None)
         self.optimizer.load_state_dict(state.optimizer_state)
+        if self.optimizer.lr != lr or getattr(self.optimizer, "beta1", None) != beta1:
+            log.info(
+                "optimizer settings from the options: lr %g (checkpoint %g)%s",
+                lr,
+                self.optimizer.lr,
+                "" if beta1 is None else f", β1 {beta1:g} (checkpoint {self.optimizer.beta1:g})",
+            )
+            self.optimizer.lr = lr
+            if beta1 is not None:
+                self.optimizer.beta1 = beta1
         if state.theta_target is not None:
             self.theta_target = state.theta_target.copy()
         self.window = ThetaWindow(opts.max_staleness)
