@@ -71,10 +71,15 @@ DEFAULT_EVAL_UPDATES = 64
 """Distinct updates whose evaluation returns are tracked at once."""
 DEFAULT_EVAL_EPISODES = 1024
 """Evaluation returns kept per update."""
-ORDERS = ("arrival", "start", "newest", "merge")
+ORDERS = ("arrival", "start", "newest", "merge", "split-length", "split-random")
 """How batches are formed: in arrival order; whole θ at a time once their episodes are back; in
 arrival order while the learner keeps up and the newest N once it has fallen behind; or in
-arrival order, every pending result (up to MERGE_MAX_BATCHES × N) in one update once behind."""
+arrival order, every pending result (up to MERGE_MAX_BATCHES × N) in one update once behind.
+Two study orders (dfd): split-length takes the oldest 2N, makes this update from the N shortest
+episodes and the next from the N longest, so that each batch holds a slice of episode lengths,
+as a many-worker cluster's arrival order does; split-random splits the same 2N at random (the
+same staleness, no selection by length)."""
+SPLIT_ORDERS = ("split-length", "split-random")
 BEHIND_BATCHES = 2
 """order="newest" or "merge", by default: with this many batches or more pending, the learner is
 behind (`Batcher(behind_batches=...)`, --behind-batches)."""
@@ -406,6 +411,12 @@ class _PendingColumns:
     def oldest_length(self) -> int:
         return int(self._length[self._head])
 
+    def permute_head(self, order: np.ndarray) -> None:
+        """Reorder the oldest len(order) results: the i-th becomes the order[i]-th of them."""
+        h, t = self._head, self._head + len(order)
+        for col in (self._reward, self._seed, self._length, self._update):
+            col[h:t] = col[h:t][order]
+
     def pop(self, k: int) -> ResultColumns:
         """The oldest `k` as a private copy, removed."""
         out = self.view(k).select(np.arange(k))
@@ -473,6 +484,8 @@ class Batcher:
             raise ValueError(f"unknown order {order!r}; expected one of {ORDERS}")
         if order == "start" and method != "dfd":
             raise ValueError("order='start' needs method dfd (fd and es use current results only)")
+        if order in SPLIT_ORDERS and method != "dfd":
+            raise ValueError(f"order={order!r} needs method dfd (its second half is delayed)")
         if order in ("newest", "merge") and method == "ars":
             raise ValueError(f"order={order!r} does not apply to ars (its batches are pairs)")
         if batch_size < 1:
@@ -494,6 +507,7 @@ class Batcher:
         self.method = method
         self.max_pending = max_pending
         self._pending = _PendingColumns(2 * max_pending)
+        self._held = False  # split orders: the head N is the second half of the last 2N
         self._current = 0
         self._counts = dict.fromkeys(Verdict, 0)
         self._timesteps = dict.fromkeys(Verdict, 0)
@@ -608,6 +622,9 @@ class Batcher:
             return self._pairs()[0].size >= self.batch_size // 2
         if self.order == "start" and self._closed >= 0:
             return self.released() > 0
+        if self.order in SPLIT_ORDERS:
+            n = self.batch_size
+            return len(self._pending) >= (n if self._held else 2 * n)
         return len(self._pending) >= self.batch_size
 
     def released(self) -> int:
@@ -656,6 +673,16 @@ class Batcher:
         elif self.order == "merge" and self._behind():
             batch = self._pending.pop(min(len(self._pending), MERGE_MAX_BATCHES * self.batch_size))
             self.merged_batches += 1
+        elif self.order in SPLIT_ORDERS:
+            if not self._held:  # the oldest 2N: the first half now, the second next update
+                two = 2 * self.batch_size
+                if self.order == "split-length":
+                    order = np.argsort(self._pending.view(two).length_n, kind="stable")
+                else:
+                    order = np.random.default_rng(self.batches).permutation(two)
+                self._pending.permute_head(order)
+            self._held = not self._held
+            batch = self._pending.pop(self.batch_size)
         else:
             batch = self._pending.pop(self.batch_size)
         self.batches += 1

@@ -68,7 +68,9 @@ class LearnerOptions:
     up, the newest N once two batches or more are pending); merge (arrival order while the learner
     keeps up, every pending result, up to 8 N, in one update once two batches or more are
     pending); dfd only, start (each θ's results together, once every worker has moved past it);
-    or auto: merge for dfd under --batch-size auto, else arrival (the paper's learner)."""
+    or auto: merge for dfd under --batch-size auto, else arrival (the paper's learner). Two study
+    orders (dfd): split-length (of the oldest 2N, the N shortest episodes now, the N longest next
+    update) and split-random (the same 2N split at random)."""
     behind_batches: int = BEHIND_BATCHES
     """--batch-order newest or merge (auto's merge included): with this many batches of results
     or more waiting, the learner counts as behind (default 2)."""
@@ -418,8 +420,9 @@ class LearnerOptions:
             f"--batch-order must be auto or one of {', '.join(ORDERS)}, not {self.batch_order!r}",
         )
         need(
-            self.batch_order != "start" or self.method == "dfd",
-            f"--batch-order start needs --method dfd, not {self.method}",
+            self.batch_order not in ("start", "split-length", "split-random")
+            or self.method == "dfd",
+            f"--batch-order {self.batch_order} needs --method dfd, not {self.method}",
         )
         need(
             self.resolved_batch_order not in ("newest", "merge") or self.method != "ars",
