@@ -233,6 +233,7 @@ class Learner:
         self.update_timesteps: dict[int, int] = {self.update: self.timesteps}
         self.eval_history: list[tuple[int, int, float]] = []  # (update, timesteps at u, mean)
         self.last_estimate = None
+        self._prev_grad: tuple[int, np.ndarray] | None = None  # (update, estimate) of the last
         self.worker_status: dict[str, tuple[float, WorkerStatus]] = {}  # key: (when, last)
         self.results_by_worker: Counter[str] = Counter()
         self.staleness_by_worker: Counter[str] = Counter()  # Σ (update at arrival − r.update)
@@ -665,12 +666,13 @@ class Learner:
         diagnostics = batch_diagnostics(
             batch, est, self.window, self.update, self.opts.sigma, theta_u=reference
         )
-        prev = self.last_estimate
         diagnostics["grad_cos_prev"] = None
-        if prev is not None and prev.update == self.update - 1:
-            denom = prev.grad_norm * est.grad_norm
+        if self._prev_grad is not None and self._prev_grad[0] == self.update - 1:
+            prev = self._prev_grad[1]
+            denom = float(np.linalg.norm(prev)) * est.grad_norm
             if denom > 0:
-                diagnostics["grad_cos_prev"] = float(prev.grad @ est.grad / denom)
+                diagnostics["grad_cos_prev"] = float(prev @ est.grad / denom)
+        self._prev_grad = (self.update, est.grad)
         if self.opts.split_diagnostics:
             diagnostics.update(
                 split_diagnostics(
@@ -1108,6 +1110,11 @@ class Learner:
             config=json.dumps(extra),
             wall_s=wall_s,
             theta_target=None if self.theta_target is self.theta else self.theta_target,
+            last_grad=(
+                self._prev_grad[1]
+                if self._prev_grad is not None and self._prev_grad[0] == self.update - 1
+                else None
+            ),
         )
 
     def _counters(self) -> dict[str, int]:
@@ -1158,6 +1165,8 @@ class Learner:
                 self.optimizer.beta1 = beta1
         if state.theta_target is not None:
             self.theta_target = state.theta_target.copy()
+        if state.last_grad is not None:
+            self._prev_grad = (state.update - 1, state.last_grad.copy())
         self.window = ThetaWindow(opts.max_staleness)
         for u, th in zip(state.window_updates.tolist(), state.window_thetas, strict=True):
             self.window.push(int(u), th.copy())

@@ -47,7 +47,7 @@ _FIXED_ARRAYS = {
     "pending_length": (np.int64, 1),
     "pending_update": (np.int64, 1),
 }
-_OPTIONAL_ARRAYS = {"theta_target": (np.float32, 1)}
+_OPTIONAL_ARRAYS = {"theta_target": (np.float32, 1), "last_grad": (np.float64, 1)}
 _META_KEYS = {
     "format",
     "version",
@@ -103,6 +103,9 @@ class LearnerState:
     theta_target: np.ndarray | None = None
     """float32 (d,): the optimizer's θ, which ``theta`` (the θ adopted from sign deltas, the one
     workers evaluate) follows; None when they are the same."""
+    last_grad: np.ndarray | None = None
+    """float64 (d,): the estimate of the last update (update − 1), for the next row's
+    grad_cos_prev; None before the first update."""
 
 
 def restore_rng(state: str | dict[str, Any]) -> np.random.Generator:
@@ -210,6 +213,8 @@ def _to_arrays(state: LearnerState) -> dict[str, np.ndarray]:
     )
     if state.theta_target is not None:
         arrays["theta_target"] = state.theta_target
+    if state.last_grad is not None:
+        arrays["last_grad"] = state.last_grad
     return arrays
 
 
@@ -297,6 +302,7 @@ def _from_arrays(arrays: dict[str, np.ndarray]) -> LearnerState:
         config=meta["config"],
         wall_s=meta["wall_s"],
         theta_target=arrays.get("theta_target"),
+        last_grad=arrays.get("last_grad"),
     )
     _check_state(state)
     return state
@@ -332,6 +338,16 @@ def _check_state(s: LearnerState) -> None:
             and s.theta_target.shape == (d,)
         ),
         "theta_target must be a float32 vector of θ's dimension",
+    )
+    need(
+        s.last_grad is None
+        or (
+            isinstance(s.last_grad, np.ndarray)
+            and s.last_grad.dtype == np.float64
+            and s.last_grad.shape == (d,)
+            and bool(np.all(np.isfinite(s.last_grad)))
+        ),
+        "last_grad must be a finite float64 vector of θ's dimension",
     )
     need(isinstance(s.optimizer_name, str), "optimizer_name must be a str")
     need(isinstance(s.optimizer_state, dict), "optimizer_state must be a dict")

@@ -187,3 +187,17 @@ def test_the_learner_reports_them_only_when_asked() -> None:
             want = g_prev @ g / (np.linalg.norm(g_prev) * np.linalg.norm(g))
             assert row["grad_cos_prev"] == pytest.approx(want)
         g_prev = g.copy()
+
+
+def test_grad_cos_prev_survives_a_checkpoint() -> None:
+    lr = learner()
+    for u in range(3):
+        feed(lr, u, stale=1)
+        lr.step()
+    state = lr.to_state(1.0)
+    assert state.last_grad is not None and np.array_equal(state.last_grad, lr.last_estimate.grad)
+    back = Learner.restore(lr.opts, state, 4, 1, 1000)
+    feed(lr, 3, stale=1), feed(back, 3, stale=1)
+    row, row_back = lr.step(), back.step()
+    assert row_back["grad_cos_prev"] is not None
+    assert row_back["grad_cos_prev"] == row["grad_cos_prev"]
