@@ -160,6 +160,9 @@ def test_failed_save_keeps_the_old_checkpoint(tmp_path: Path, monkeypatch) -> No
         ({"counters": {"accepted": 1.5}}, "counter"),
         ({"optimizer_state": {"m": np.array(["x"])}}, "numeric"),
         ({"update": -1}, "update"),
+        ({"last_grad": np.zeros(D + 1)}, "last_grad"),
+        ({"last_grad": np.full(D, np.nan)}, "last_grad"),
+        ({"last_grad": np.zeros(D, np.float32)}, "last_grad"),
     ],
 )
 def test_invalid_state_is_not_saved(tmp_path: Path, change: dict, match: str) -> None:
