@@ -78,7 +78,8 @@ arrival order, every pending result (up to MERGE_MAX_BATCHES × N) in one update
 Two study orders (dfd): split-length takes the oldest 2N, makes this update from the N shortest
 episodes and the next from the N longest, so that each batch holds a slice of episode lengths,
 as a many-worker cluster's arrival order does; split-random splits the same 2N at random (the
-same staleness, no selection by length)."""
+same staleness, no selection by length). The held half is the head of the pending results; which
+half is held is not in a checkpoint, so a resumed learner splits its pending results anew."""
 SPLIT_ORDERS = ("split-length", "split-random")
 BEHIND_BATCHES = 2
 """order="newest" or "merge", by default: with this many batches or more pending, the learner is
