@@ -7,22 +7,8 @@ import dataclasses
 
 import numpy as np
 
-from dfd.learner.options import LearnerOptions
 from dfd.learner.service import Learner
-from dfd.protocol.records import Result, ResultColumns
-
-
-def learner(**kw) -> Learner:
-    opts = LearnerOptions(
-        env="InvertedPendulum-v5", run_id="resume", noise_size=2**16, hidden=(4,), batch_size=4,
-        reward_shift=0.0, **kw,
-    ).validate()  # fmt: skip
-    return Learner.create(opts, 4, 1, 1000)
-
-
-def feed(lr: Learner, u: int) -> None:
-    rows = [Result(float((7 * i + u) % 5), 100 * u + 11 * i, 10 + i, u) for i in range(4)]
-    lr.ingest_records(None, ResultColumns.from_results(rows), 0.0)
+from tests.learner.test_lr_warmup import feed, learner
 
 
 def test_the_options_lr_and_beta1_replace_the_checkpoints() -> None:
