@@ -308,6 +308,11 @@ def _from_arrays(arrays: dict[str, np.ndarray]) -> LearnerState:
     return state
 
 
+def _optional_vector(x: object, dtype: type, d: int) -> bool:
+    """None, or a numpy vector of `dtype` and length `d`."""
+    return x is None or (isinstance(x, np.ndarray) and x.dtype == dtype and x.shape == (d,))
+
+
 def _check_state(s: LearnerState) -> None:
     def need(ok: bool, message: str) -> None:
         if not ok:
@@ -331,22 +336,12 @@ def _check_state(s: LearnerState) -> None:
     )
     d = s.theta.shape[0]
     need(
-        s.theta_target is None
-        or (
-            isinstance(s.theta_target, np.ndarray)
-            and s.theta_target.dtype == np.float32
-            and s.theta_target.shape == (d,)
-        ),
+        _optional_vector(s.theta_target, np.float32, d),
         "theta_target must be a float32 vector of θ's dimension",
     )
     need(
-        s.last_grad is None
-        or (
-            isinstance(s.last_grad, np.ndarray)
-            and s.last_grad.dtype == np.float64
-            and s.last_grad.shape == (d,)
-            and bool(np.all(np.isfinite(s.last_grad)))
-        ),
+        _optional_vector(s.last_grad, np.float64, d)
+        and (s.last_grad is None or bool(np.all(np.isfinite(s.last_grad)))),
         "last_grad must be a finite float64 vector of θ's dimension",
     )
     need(isinstance(s.optimizer_name, str), "optimizer_name must be a str")
