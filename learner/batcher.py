@@ -413,7 +413,7 @@ class _PendingColumns:
         return int(self._length[self._head])
 
     def permute_head(self, order: np.ndarray) -> None:
-        """Reorder the oldest len(order) results: the i-th becomes the order[i]-th of them."""
+        """Reorder the oldest len(order) results: position i gets the one that was at order[i]."""
         h, t = self._head, self._head + len(order)
         for col in (self._reward, self._seed, self._length, self._update):
             col[h:t] = col[h:t][order]

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from dfd.learner.batcher import BEHIND_BATCHES, DEFAULT_MAX_STALENESS, ORDERS
+from dfd.learner.batcher import BEHIND_BATCHES, DEFAULT_MAX_STALENESS, ORDERS, SPLIT_ORDERS
 from dfd.learner.estimators import COHORT_SCALES, DIRECTIONS, REFERENCES, RUNNING_SCALES
 from dfd.protocol.policy import INIT_SCHEMES
 
@@ -420,8 +420,7 @@ class LearnerOptions:
             f"--batch-order must be auto or one of {', '.join(ORDERS)}, not {self.batch_order!r}",
         )
         need(
-            self.batch_order not in ("start", "split-length", "split-random")
-            or self.method == "dfd",
+            self.batch_order not in ("start", *SPLIT_ORDERS) or self.method == "dfd",
             f"--batch-order {self.batch_order} needs --method dfd, not {self.method}",
         )
         need(
