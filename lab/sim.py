@@ -13,8 +13,9 @@ What is modelled as in the services (learner/service.py, worker/service.py):
 - a worker adopts the newest θ that arrived before its next step; slots whose episode ended start
   the next one on it (the engine's own rule);
 - results leave a worker at most every ``min(25 ms, a tenth of its estimate of the time between
-  updates)``, the worker service's rule, together in one message; observation statistics every
-  ``obs_stat_every_s``, status (busy, envs) every 2 s;
+  updates)``, the worker service's rule, together in one message; observation statistics when
+  the engine says they are due (``Engine.obs_stats_due``: every ``obs_stat_every_s``, and sooner
+  by their count), status (busy, envs) every 2 s;
 - the learner takes in every message that arrived before it is free, then updates while a batch
   is ready, exactly the order of its loop; θ_{u+1} leaves it ``update_s`` after the batch was taken;
 - evaluation episodes run on the workers, as the θ message's ``eval_quota`` asks. One deliberate
@@ -382,10 +383,8 @@ class VirtualCluster:
             self._send(t_end, "results", (wk.key, wk.pending))
             wk.pending = []
             wk.last_send = t_end
-        if t_end - wk.last_obs >= self.learner.run_config.obs_stat_every_s:
-            delta = wk.engine.take_obs_delta()
-            if delta.count > 0:
-                self._send(t_end, "obs", delta)
+        if wk.engine.obs_stats_due(t_end - wk.last_obs, self.learner.run_config.obs_stat_every_s):
+            self._send(t_end, "obs", wk.engine.take_obs_delta())
             wk.last_obs = t_end
         if t_end - wk.last_status >= STATUS_EVERY_S:
             status = WorkerStatus(

@@ -117,6 +117,16 @@ worker that does not hold θ_u fetches it when the beat names it, and for every 
 a sign of life (--pause-after-s). A slow learner (N = 400 on a long-episode task takes tens of
 seconds an update) so sends ~25 bytes per THETA_REPEAT_S between updates under deltas, not a
 7.5 KB replay or a 43 KB keyframe."""
+OBS_STATS_MIN_COUNT = 10_000
+"""The observation statistics the θ messages carry (the workers' normalizer) stay the identity
+(mean 0, std 1) until the learner's hold at least this many observations. Workers send theirs
+soon (dfd.worker.engine.OBS_STATS_GROWTH), and the first few hundred come from the first
+policies' short episodes near the initial state: a std from them is tiny, every later input is
+scaled up by it and clipped, and learning suffered. Simulated InvertedPendulum-v5 as
+tests/integration/test_training.py runs it (linear policy, N = 20, 2 × 2 envs, 8 seeds):
+normalizing from the first 200 observations of each worker reached an evaluation of 500 on 2 of
+8 seeds; from 10,000 in all, 8 of 8, after a median of 24 updates (on a once-a-second cadence
+alone, 8 of 8 after 67; docs/scaling.md)."""
 LEARNER_STATUS_EVERY_S = 1.0
 """The figures the ``learner_status`` queryable answers with are refreshed this often."""
 STATUS_FRESH_S = 10.0
@@ -701,7 +711,7 @@ class Learner:
         self.theta_target = target
         self.update += 1
         self.window.push(self.update, self.theta)
-        if self.obs_stat.count > 1:
+        if self.obs_stat.count >= OBS_STATS_MIN_COUNT:
             self.obs_snapshot = (
                 self.obs_stat.mean.astype(np.float32),
                 self.obs_stat.std.astype(np.float32),

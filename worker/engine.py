@@ -86,6 +86,19 @@ MAX_PENDING_EVALS_PER_ENV = 4
 STAT_BLOCK_STEPS = 64
 """Lockstep iterations of raw observations buffered before one ``RunningStat.push_batch``."""
 
+OBS_STATS_GROWTH = 0.1
+"""`Engine.obs_stats_due`: observation statistics go out once the observations since the last
+delta are this share of all this engine has sent (and at least OBS_STATS_MIN_COUNT), besides
+every ``obs_stat_every_s`` seconds. The learner's normalizer is a running mean and variance over
+every observation, so its figures then lag the workers' by at most about a tenth of the data,
+however fast the cluster steps: on a time cadence alone, 64 one-env Hopper-v5 workers made
+~120 updates, the whole plateau, on unnormalized observations before the first delta came
+(docs/scaling.md). The deltas this adds are few: ~log(n / 2000) / log 1.1 for n steps, 35 over
+a 20k-step run, 70 over a million; ARS and OpenAI's ES merge their observation statistics at
+every iteration."""
+OBS_STATS_MIN_COUNT = 200
+"""The fewest observations a delta carries before it is sent for its count (not its age)."""
+
 _STREAMS = {"offsets": 0, "actions": 1}
 _RESETS = 2
 
@@ -298,6 +311,8 @@ class Engine:
         self._stat_buf = np.zeros((STAT_BLOCK_STEPS, K, n_obs), np.float64)
         self._stat_n = 0
         self._stat = RunningStat(n_obs)
+        self.obs_sent = 0
+        """Observations in the deltas `take_obs_delta` has returned."""
         self._offset_rng = rng_for(seed, "offsets")
         self._action_rng = rng_for(seed, "actions")
         self._slots = [_Slot() for _ in range(K)]
@@ -391,7 +406,25 @@ class Engine:
     def take_obs_delta(self) -> RunningStat:
         """Statistics of the raw observations the policy acted on since the last call."""
         self._flush_stats()
-        return self._stat.delta_and_reset()
+        delta = self._stat.delta_and_reset()
+        self.obs_sent += delta.count
+        return delta
+
+    @property
+    def obs_pending(self) -> int:
+        """Observations recorded since the last `take_obs_delta`."""
+        return self._stat.count + self._stat_n * self.num_envs
+
+    def obs_stats_due(self, since_s: float, every_s: float) -> bool:
+        """Whether to take and send the observation delta now, `since_s` seconds after the
+        last: every `every_s` seconds, and sooner once it holds OBS_STATS_GROWTH of all the
+        observations sent so far (at least OBS_STATS_MIN_COUNT). Never for an empty delta."""
+        pending = self.obs_pending
+        if pending == 0:
+            return False
+        return since_s >= every_s or pending >= max(
+            OBS_STATS_MIN_COUNT, OBS_STATS_GROWTH * self.obs_sent
+        )
 
     def close(self) -> None:
         if self._vec is not None:

@@ -296,10 +296,8 @@ def _work(
             if pending and (now - last_send >= send_every or len(pending) >= MAX_BATCH_RECORDS):
                 send_pending()
                 last_send = now
-            if now - last_obs >= cfg.obs_stat_every_s:
-                delta = engine.take_obs_delta()
-                if delta.count > 0:
-                    t.put_obs(encode_obs_delta(delta))
+            if engine.obs_stats_due(now - last_obs, cfg.obs_stat_every_s):
+                t.put_obs(encode_obs_delta(engine.take_obs_delta()))
                 last_obs = now
             if now - last_status >= STATUS_EVERY_S:
                 busy0, t0 = busy_mark

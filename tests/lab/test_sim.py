@@ -85,16 +85,38 @@ def test_virtual_time_is_env_steps_times_step_cost_over_workers(tmp_path: Path) 
     assert summary["timesteps"] >= 6000
 
 
-def test_a_slower_worker_delivers_proportionally_fewer_results(tmp_path: Path) -> None:
+def test_observation_statistics_reach_the_learner_before_a_second_has_passed(
+    tmp_path: Path,
+) -> None:
+    """On a fast cluster a whole run can take less than obs_stat_every_s of virtual time; the
+    learner's normalizer must still have the workers' observations (sent by their count), all
+    but the last tenth or so of each worker's."""
+    opts = SimOptions(learner=_opts(tmp_path, "o"), workers=3, envs_per_worker=4)
+    cost = CostModel(step_s_by_k={4: 1e-4}, update_base_s=1e-4, update_per_result_s=0.0)
+    cluster = VirtualCluster(opts, cost)
+    summary = cluster.run(tmp_path / "o")
+    every_s = cluster.learner.run_config.obs_stat_every_s
+    assert summary["wall_s"] < every_s / 4  # a time cadence alone would have sent nothing
+    got = cluster.learner.obs_stat.count
+    sent = sum(w.engine.obs_sent for w in cluster.workers)
+    assert 0 < got <= sent
+    assert got >= 0.8 * summary["sim"]["env_steps_simulated"]
+    assert load_state(tmp_path / "o" / "checkpoint.npz").obs_count == got
+
+
+def test_a_slower_worker_steps_and_delivers_proportionally_less(tmp_path: Path) -> None:
+    """Three times the step cost: a third of the env steps, and about a third of the results
+    (their episodes' lengths differ a little, as their θs do)."""
     opts = SimOptions(
         learner=_opts(tmp_path, "s", total_timesteps=20_000), workers=2, envs_per_worker=4
     )
     cluster = VirtualCluster(opts, _cost(speed_spread=0.0))
     cluster.workers[1].step_s *= 3.0
     summary = cluster.run(tmp_path / "s")
+    fast, slow = (w.engine.env_steps for w in cluster.workers)
+    assert fast / slow == pytest.approx(3.0, rel=0.02)
     by = summary["results_by_worker"]
-    fast, slow = by["sim/worker-0"], by["sim/worker-1"]
-    assert fast / slow == pytest.approx(3.0, rel=0.2)
+    assert by["sim/worker-0"] / by["sim/worker-1"] == pytest.approx(3.0, rel=0.4)
 
 
 def test_the_same_options_give_the_same_run(tmp_path: Path) -> None:
