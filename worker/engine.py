@@ -93,9 +93,9 @@ every ``obs_stat_every_s`` seconds. The learner's normalizer is a running mean a
 every observation, so its figures then lag the workers' by at most about a tenth of the data,
 however fast the cluster steps: on a time cadence alone, 64 one-env Hopper-v5 workers made
 ~120 updates, the whole plateau, on unnormalized observations before the first delta came
-(docs/scaling.md). The deltas this adds are few: ~log(n / 2000) / log 1.1 for n steps, 35 over
-a 20k-step run, 70 over a million; ARS and OpenAI's ES merge their observation statistics at
-every iteration."""
+(docs/scaling.md). The deltas this adds are few: ~10 + log(n / 2000) / log 1.1 for n
+observations, 35 over 20k, 75 over a million; ARS and OpenAI's ES merge their observation
+statistics at every iteration."""
 OBS_STATS_MIN_COUNT = 200
 """The fewest observations a delta carries before it is sent for its count (not its age)."""
 
