@@ -119,10 +119,10 @@ seconds an update) so sends ~25 bytes per THETA_REPEAT_S between updates under d
 7.5 KB replay or a 43 KB keyframe."""
 OBS_STATS_MIN_COUNT = 10_000
 """The observation statistics the θ messages carry (the workers' normalizer) stay the identity
-(mean 0, std 1) until the learner's hold at least this many observations. Workers send theirs
-soon (dfd.worker.engine.OBS_STATS_GROWTH), and the first few hundred come from the first
-policies' short episodes near the initial state: a std from them is tiny, every later input is
-scaled up by it and clipped, and learning suffered. Simulated InvertedPendulum-v5 as
+(mean 0, std 1) until the learner's statistics hold at least this many observations. Workers
+send theirs soon (dfd.worker.engine.OBS_STATS_GROWTH), and the first few hundred come from the
+first policies' short episodes near the initial state: a std from them is tiny, every later
+input is scaled up by it and clipped, and learning suffered. Simulated InvertedPendulum-v5 as
 tests/integration/test_training.py runs it (linear policy, N = 20, 2 × 2 envs, 8 seeds):
 normalizing from the first 200 observations of each worker reached an evaluation of 500 on 2 of
 8 seeds; from 10,000 in all, 8 of 8, after a median of 24 updates (on a once-a-second cadence
