@@ -309,7 +309,7 @@ def _worker_child(
     eng.take_obs_delta()
     t0 = clock()
     busy0, steps0 = eng.busy_s, eng.env_steps
-    next_update, next_obs, deadline = t0 + update_every, t0 + 1.0, t0 + seconds
+    next_update, last_obs, deadline = t0 + update_every, t0, t0 + seconds
     theta, update = msg.theta.copy(), 0
     pending, next_send = [], t0 + RESULTS_EVERY_S
     while True:
@@ -328,11 +328,9 @@ def _worker_child(
             quota = 1 if update % 5 == 0 else 0
             eng.set_theta(dataclasses.replace(msg, update=update, theta=theta, eval_quota=quota))
             next_update += update_every
-        if now >= next_obs:
-            delta = eng.take_obs_delta()
-            if delta.count:
-                encode_obs_delta(delta)
-            next_obs += 1.0
+        if eng.obs_stats_due(now - last_obs, 1.0):  # the service's rule, every_s of its config
+            encode_obs_delta(eng.take_obs_delta())
+            last_obs = now
     wall = clock() - t0
     out = {
         "rate": (eng.env_steps - steps0) / wall,
@@ -381,18 +379,13 @@ def _machine() -> str:
 
 def main(argv: list[str] | None = None) -> None:
     from dfd.protocol.noise import DEFAULT_TABLE_SEED, DEFAULT_TABLE_SIZE, NoiseTable
-    from dfd.worker.engine import (
-        DEFAULT_ENVS_PER_PROC,
-        DEFAULT_ENVS_PER_PROC_FIXED_LENGTH,
-        default_envs_per_proc,
-    )
+    from dfd.worker.engine import DEFAULT_ENVS_PER_PROC, default_envs_per_proc
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--envs", nargs="+", default=ENVS)
     p.add_argument(
         "--ks", type=lambda s: [int(k) for k in s.split(",")], default=None,
-        help=f"envs per process to measure (default 1,4,8,{DEFAULT_ENVS_PER_PROC},"
-        f"{DEFAULT_ENVS_PER_PROC_FIXED_LENGTH})",
+        help=f"envs per process to measure (default 1,{DEFAULT_ENVS_PER_PROC},8,16)",
     )  # fmt: skip
     p.add_argument("--rounds", type=int, default=10, help="interleaved rounds")
     p.add_argument("--slice", type=float, default=0.5, help="seconds per variant per round")
@@ -406,7 +399,7 @@ def main(argv: list[str] | None = None) -> None:
         "the time limit, as a trained policy's do (no per-episode costs every ~20 steps)",
     )  # fmt: skip
     args = p.parse_args(argv)
-    ks = args.ks or sorted({1, 4, 8, DEFAULT_ENVS_PER_PROC, DEFAULT_ENVS_PER_PROC_FIXED_LENGTH})
+    ks = args.ks or sorted({1, DEFAULT_ENVS_PER_PROC, 8, 16})
     noise = (DEFAULT_TABLE_SEED, args.noise_size)
     NoiseTable.shared(*noise)  # build the host's table once, before the children map it
     print(f"machine: {_machine()}; load average {os.getloadavg()[0]:.2f} at start")
@@ -414,8 +407,7 @@ def main(argv: list[str] | None = None) -> None:
         print("terminate_when_unhealthy=False for Hopper, Walker2d and Ant")
     print(
         f"{args.rounds} rounds x {args.slice:g} s slices; worker runs {args.worker_seconds:g} s; "
-        f"default K = {DEFAULT_ENVS_PER_PROC} ({DEFAULT_ENVS_PER_PROC_FIXED_LENGTH} where episodes "
-        "always run to the time limit)",
+        f"default K = {DEFAULT_ENVS_PER_PROC} for every env",
         flush=True,
     )
     lines = [
