@@ -88,15 +88,15 @@ STAT_BLOCK_STEPS = 64
 
 OBS_STATS_GROWTH = 0.1
 """`Engine.obs_stats_due`: observation statistics go out once the observations since the last
-delta are this share of all this engine has sent (and at least OBS_STATS_MIN_COUNT), besides
+delta are this share of all this engine has sent (and at least OBS_DELTA_MIN_COUNT), besides
 every ``obs_stat_every_s`` seconds. The learner's normalizer is a running mean and variance over
 every observation, so its figures then lag the workers' by at most about a tenth of the data,
 however fast the cluster steps: on a time cadence alone, 64 one-env Hopper-v5 workers made
-~120 updates, the whole plateau, on unnormalized observations before the first delta came
+~150 updates, nearly the whole plateau, on unnormalized observations before the first delta came
 (docs/scaling.md). The deltas this adds are few: ~10 + log(n / 2000) / log 1.1 for n
 observations, 35 over 20k, 75 over a million; ARS and OpenAI's ES merge their observation
 statistics at every iteration."""
-OBS_STATS_MIN_COUNT = 200
+OBS_DELTA_MIN_COUNT = 200
 """The fewest observations a delta carries before it is sent for its count (not its age)."""
 
 _STREAMS = {"offsets": 0, "actions": 1}
@@ -418,12 +418,12 @@ class Engine:
     def obs_stats_due(self, since_s: float, every_s: float) -> bool:
         """Whether to take and send the observation delta now, `since_s` seconds after the
         last: every `every_s` seconds, and sooner once it holds OBS_STATS_GROWTH of all the
-        observations sent so far (at least OBS_STATS_MIN_COUNT). Never for an empty delta."""
+        observations sent so far (at least OBS_DELTA_MIN_COUNT). Never for an empty delta."""
         pending = self.obs_pending
         if pending == 0:
             return False
         return since_s >= every_s or pending >= max(
-            OBS_STATS_MIN_COUNT, OBS_STATS_GROWTH * self.obs_sent
+            OBS_DELTA_MIN_COUNT, OBS_STATS_GROWTH * self.obs_sent
         )
 
     def close(self) -> None:

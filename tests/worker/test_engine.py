@@ -22,8 +22,8 @@ from dfd.protocol.records import split_seed
 from dfd.worker.engine import (
     DEFAULT_ENVS_PER_PROC,
     MAX_PENDING_EVALS_PER_ENV,
+    OBS_DELTA_MIN_COUNT,
     OBS_STATS_GROWTH,
-    OBS_STATS_MIN_COUNT,
     BatchedPolicy,
     Engine,
     default_envs_per_proc,
@@ -213,29 +213,29 @@ def test_episodes_use_the_theta_they_started_on(noise):
 
 def test_observation_statistics_are_due_by_age_or_by_their_count(noise):
     """A delta is due every `every_s` seconds, and sooner once it holds OBS_STATS_GROWTH of all
-    observations sent (at least OBS_STATS_MIN_COUNT); never when empty. Every observation is
+    observations sent (at least OBS_DELTA_MIN_COUNT); never when empty. Every observation is
     either pending or sent."""
     spec = make_spec("Hopper-v5")
     eng = make_engine("Hopper-v5", spec, noise, num_envs=2)
     try:
         assert eng.obs_pending == 0 and not eng.obs_stats_due(1e9, 1.0)  # nothing to send
         eng.set_theta(make_msg(spec))
-        eng.step_many(OBS_STATS_MIN_COUNT // 2 - 1, lambda: False)  # 2 envs: just below the min
-        assert eng.obs_pending == OBS_STATS_MIN_COUNT - 2
+        eng.step_many(OBS_DELTA_MIN_COUNT // 2 - 1, lambda: False)  # 2 envs: just below the min
+        assert eng.obs_pending == OBS_DELTA_MIN_COUNT - 2
         assert not eng.obs_stats_due(0.5, 1.0)
         assert eng.obs_stats_due(1.0, 1.0)  # old enough
         eng.step_many(1, lambda: False)
         assert eng.obs_stats_due(0.0, 1.0)  # many enough
         first = eng.take_obs_delta()
-        assert first.count == OBS_STATS_MIN_COUNT == eng.obs_sent and eng.obs_pending == 0
-        while eng.obs_sent < 20 * OBS_STATS_MIN_COUNT:  # deltas of the minimum, sent by age
-            eng.step_many(OBS_STATS_MIN_COUNT // 2, lambda: False)
-            by_count = OBS_STATS_MIN_COUNT >= OBS_STATS_GROWTH * eng.obs_sent
+        assert first.count == OBS_DELTA_MIN_COUNT == eng.obs_sent and eng.obs_pending == 0
+        while eng.obs_sent < 20 * OBS_DELTA_MIN_COUNT:  # deltas of the minimum, sent by age
+            eng.step_many(OBS_DELTA_MIN_COUNT // 2, lambda: False)
+            by_count = OBS_DELTA_MIN_COUNT >= OBS_STATS_GROWTH * eng.obs_sent
             assert eng.obs_stats_due(0.0, 1.0) is by_count
             assert eng.obs_stats_due(1.0, 1.0)
             eng.take_obs_delta()
         need = math.ceil(OBS_STATS_GROWTH * eng.obs_sent)  # now above the minimum
-        assert need > OBS_STATS_MIN_COUNT
+        assert need > OBS_DELTA_MIN_COUNT
         eng.step_many((need - 1) // 2, lambda: False)
         assert eng.obs_pending < need and not eng.obs_stats_due(0.0, 1.0)
         eng.step_many(1, lambda: False)
