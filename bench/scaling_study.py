@@ -114,13 +114,16 @@ def med(values: list[float]) -> float:
     return statistics.median(values) if values else math.nan
 
 
-def fmt(values: list, digits: int = 0, scale: float = 1.0) -> str:
+def fmt(values: list, digits: int = 0, scale: float = 1.0, sig: int = 0) -> str:
+    """median (min–max); `sig` > 0: that many significant digits instead of `digits` decimals."""
     values = [v for v in values if v is not None]
     if not values:
         return "-"
 
     def one(v: float) -> str:
-        return "-" if math.isinf(v) else f"{v / scale:.{digits}f}"
+        if math.isinf(v):
+            return "-"
+        return f"{v / scale:.{sig}g}" if sig else f"{v / scale:.{digits}f}"
 
     return f"{one(med(values))} ({one(min(values))}–{one(max(values))})"
 
@@ -162,7 +165,7 @@ def table(args, cells: list[tuple[str, int, int]]) -> tuple[str, dict]:
             speed = base / m if m and not math.isinf(m) else math.nan
             row += [
                 fmt(steps, 2, 1e6),
-                fmt(wall, 1),
+                fmt(wall, sig=3),
                 "-" if math.isnan(speed) or math.isinf(speed) else f"{speed:.1f}×",
                 fmt([f[f"updates@{t:g}"] for f in figs]),
             ]

@@ -54,11 +54,12 @@ def test_the_rule() -> None:
         auto_batch_size(4, 0.0, 8)
 
 
-def test_the_default_rule_is_40_up_to_64_envs_then_five_per_eight() -> None:
-    """The defaults' N (docs/scaling.md: at 64 one-env workers N = 40 reached Hopper-v5's 2000
-    in about half the steps of N = 80)."""
+def test_the_default_rule_is_20_up_to_64_envs_then_five_per_sixteen() -> None:
+    """The defaults' N (docs/scaling.md, "N = 0.3125 E"): at 64 one-env workers N = 20 reached
+    Hopper-v5's 2000 in about half the steps and time of N = 40; at 128, N = 40 in 0.6× of
+    N = 80's."""
     lr = _learner(batch_size="auto")
-    for envs, n in ((8, 40), (64, 40), (65, 41), (128, 80), (1024, 640)):
+    for envs, n in ((8, 20), (64, 20), (65, 21), (128, 40), (1024, 320)):
         lr.ingest_status(KEYS.status("a"), _status(envs), now=0.0)
         assert lr.batcher.batch_size == n, envs
 
