@@ -58,10 +58,10 @@ class LearnerOptions:
     batch_size: int | str = "auto"
     """Results per update N (es, ars: N evaluations, N/2 pairs), or auto: N follows the envs in
     flight (ars: 16, ARS's 8 directions on Hopper)."""
-    batch_per_env: float = 0.3125
+    batch_per_env: float = 0.15625
     """With --batch-size auto: N = max(--batch-min, this × the envs in flight workers report)
-    (20 up to 64 envs in flight, then 5 results per 16 envs: a result is used about 3.5 updates
-    after its θ, which the lookahead carries)."""
+    (20 up to 128 envs in flight, then 5 results per 32 envs: on a cluster a result is used
+    about 6 updates after its θ, which the lookahead carries)."""
     batch_min: int = 20
     """With --batch-size auto: the smallest N (also N until workers have reported)."""
     batch_order: str = "auto"

@@ -54,12 +54,11 @@ def test_the_rule() -> None:
         auto_batch_size(4, 0.0, 8)
 
 
-def test_the_default_rule_is_20_up_to_64_envs_then_five_per_sixteen() -> None:
-    """The defaults' N (docs/scaling.md, "N = 0.3125 E"): at 64 one-env workers N = 20 reached
-    Hopper-v5's 2000 in about half the steps and time of N = 40; at 128, N = 40 in 0.6× of
-    N = 80's."""
+def test_the_default_rule_is_20_up_to_128_envs_then_five_per_thirty_two() -> None:
+    """The defaults' N (docs/scaling.md, "N = E / 6.4"): at 128 and 256 one-env workers N = E / 6.4
+    reached Hopper-v5's 2000 in less virtual time than N = E / 3.2, at 64 in less than N = 40."""
     lr = _learner(batch_size="auto")
-    for envs, n in ((8, 20), (64, 20), (65, 21), (128, 40), (1024, 320)):
+    for envs, n in ((8, 20), (64, 20), (128, 20), (129, 21), (256, 40), (1024, 160)):
         lr.ingest_status(KEYS.status("a"), _status(envs), now=0.0)
         assert lr.batcher.batch_size == n, envs
 
