@@ -71,7 +71,12 @@ def test_bar_on_a_terminal_and_sigint_gives_the_terminal_back(tmp_path):
             lambda: (run_dir / "metrics.jsonl").exists() and len(read_metrics(run_dir)) >= 20,
             timeout=WAIT_S,
         ), bytes(out).decode(errors="replace")[-2000:]
-        assert wait_for(lambda: b" updates" in out and b"env steps/s" in out, timeout=WAIT_S)
+        # both workers in the bar: on a busy machine a worker's link can drop and come back, and
+        # the bar counts the workers whose status is fresh, so wait for it rather than assume it
+        assert wait_for(
+            lambda: b" updates" in out and b"env steps/s" in out and b"2 workers" in out,
+            timeout=WAIT_S,
+        ), bytes(out).decode(errors="replace")[-2000:]
         learner.send_signal(signal.SIGINT)
         assert learner.wait(timeout=WAIT_S) == 0, bytes(out).decode(errors="replace")[-2000:]
     finally:
