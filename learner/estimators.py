@@ -28,7 +28,9 @@ share one ν_k, so ‖λ_i‖² = σ²‖ε_i‖² − 2σ s_i ε_i·ν_k + ‖�
     g = (σ/N) Σ_i w_i s_i ε_i − (1/N) Σ_k (Σ_{i∈k} w_i) ν_k,     w_i = (R̃_i − R̃_ref) / ‖λ_i‖²
 
 computed over row chunks of ε small enough to stay in a core's L2 cache while the three passes
-over them run (ε·ε, ε·ν_k, Σ w_i s_i ε_i): those passes are float32, the table's own type, through
+over them run (ε·ε, ε·ν_k, Σ w_i s_i ε_i). The results are sorted by u_i first, so the chunks
+run over the whole batch whatever the number of θs it spans, with one ε·ν_k product per group a
+chunk holds, and each ν_k is made once. The passes are float32, the table's own type, through
 BLAS, and everything per result (‖λ_i‖², w_i) and the sum over chunks is float64. That halves
 the estimate's CPU time against float64 passes at N = 400 (`bench/learner_load.py --cpu`,
 docs/performance.md) and agrees with them to ~1e-6 of the estimate's largest component (ES is
@@ -118,6 +120,13 @@ REF_MIN_FRACTION = Fraction(1, 5)
 
 # float32 elements of ε gathered at once (1 MiB): the chunk and its three passes stay in L2.
 CHUNK_ELEMENTS = 1 << 18
+
+
+def _row_sq(x: np.ndarray) -> np.ndarray:
+    """‖x_i‖² of each row: numpy's vecdot (BLAS dots, ~2.5× einsum's speed at d = 5,318) where
+    numpy has it (>= 2.0), einsum before."""
+    vecdot = getattr(np, "vecdot", None)
+    return vecdot(x, x) if vecdot is not None else np.einsum("ij,ij->i", x, x)
 
 
 class NoiseSource(Protocol):
@@ -445,49 +454,70 @@ def estimate(
     weights_n = np.empty(n)
     lambda_sq_n = np.empty(n)
     lambda_dot_nu_n = np.empty(n)
-    rows = max(1, CHUNK_ELEMENTS // d)
-    eps_chunk = np.empty((min(rows, n), d), dtype=np.float32)
     data = getattr(noise, "data", None)
     table = None
     if isinstance(data, np.ndarray) and data.dtype == np.float32 and data.shape == (noise.size,):
         table = data
-    group_updates, group_of = np.unique(update_n, return_inverse=True)
+    # The used results grouped by u_i (a stable sort): every group's ν_k = θ_u − θ_{u_k} is
+    # made once, and the rows are then walked in chunks whatever the groups' sizes, so a batch
+    # spread over many θs costs a few calls per chunk, not a pass per θ.
+    order = np.argsort(update_n, kind="stable")
+    sorted_u = update_n[order]
+    first = np.flatnonzero(np.r_[True, sorted_u[1:] != sorted_u[:-1]])
+    group_updates = sorted_u[first]
+    bounds = np.r_[first, n]
+    group_sorted = np.repeat(np.arange(group_updates.size), np.diff(bounds))
+    has_nu = np.array(
+        [(int(u_k) != update or current_nu) and direction == "lambda" for u_k in group_updates]
+    )
+    nu_gd = None
+    nu_sq_g = np.zeros(group_updates.size)
+    if has_nu.any():
+        nu_gd = np.zeros((group_updates.size, d))
+        for k in np.flatnonzero(has_nu).tolist():
+            nu_gd[k] = theta_u64 - _window_theta(window, int(group_updates[k]), d)
+        nu_sq_g = np.einsum("ij,ij->i", nu_gd, nu_gd)
+        nu32_gd = nu_gd.astype(np.float32)
+    rows = max(1, CHUNK_ELEMENTS // d)
+    eps_chunk = np.empty((min(rows, n), d), dtype=np.float32)
+    for start in range(0, n, rows):
+        idx = order[start : start + rows]
+        eps = eps_chunk[: idx.size]
+        if table is None:
+            for j, i in enumerate(idx.tolist()):
+                eps[j] = noise.get(int(offset_n[i]), d)
+        else:  # the same rows, sliced straight from the table: offsets were checked above
+            for j, o in enumerate(offset_n[idx].tolist()):
+                eps[j] = table[o : o + d]
+        s = sign_n[idx]
+        g = group_sorted[start : start + idx.size]
+        eps_sq = _row_sq(eps).astype(np.float64)
+        eps_nu = np.zeros(idx.size)
+        if nu_gd is not None:
+            # one matrix-vector product per group the chunk holds (rows of a group are adjacent)
+            cuts = np.flatnonzero(np.r_[True, g[1:] != g[:-1], True])
+            for a, b in zip(cuts[:-1].tolist(), cuts[1:].tolist(), strict=True):
+                k = int(g[a])
+                if has_nu[k]:
+                    eps_nu[a:b] = eps[a:b] @ nu32_gd[k]
+        lam_sq = sigma * sigma * eps_sq - 2.0 * sigma * s * eps_nu + nu_sq_g[g]
+        if method == "es":
+            w = centered_n[idx] / (sigma * sigma)
+        else:
+            # λ = 0 only if ν = σsε exactly; it then carries no direction and weighs 0.
+            w = np.divide(centered_n[idx], lam_sq, out=np.zeros(idx.size), where=lam_sq > 0)
+        grad += (sigma * s * w).astype(np.float32) @ eps
+        weights_n[idx] = w
+        lambda_sq_n[idx] = lam_sq
+        lambda_dot_nu_n[idx] = sigma * s * eps_nu - nu_sq_g[g]
     nu_updates: list[int] = []
     nu_coefs: list[float] = []
-    for k, u_k in enumerate(group_updates):
-        delayed_nu = (u_k != update or current_nu) and direction == "lambda"
-        nu = theta_u64 - _window_theta(window, int(u_k), d) if delayed_nu else None
-        nu_sq = float(nu @ nu) if nu is not None else 0.0
-        nu32 = nu.astype(np.float32) if nu is not None else None
-        w_sum = 0.0
-        members = np.flatnonzero(group_of == k)
-        for start in range(0, members.size, rows):
-            idx = members[start : start + rows]
-            eps = eps_chunk[: idx.size]
-            if table is None:
-                for j, i in enumerate(idx):
-                    eps[j] = noise.get(int(offset_n[i]), d)
-            else:  # the same rows, sliced straight from the table: offsets were checked above
-                for j, o in enumerate(offset_n[idx].tolist()):
-                    eps[j] = table[o : o + d]
-            s = sign_n[idx]
-            eps_sq = np.einsum("ij,ij->i", eps, eps).astype(np.float64)
-            eps_nu = (eps @ nu32).astype(np.float64) if nu32 is not None else np.zeros(idx.size)
-            lam_sq = sigma * sigma * eps_sq - 2.0 * sigma * s * eps_nu + nu_sq
-            if method == "es":
-                w = centered_n[idx] / (sigma * sigma)
-            else:
-                # λ = 0 only if ν = σsε exactly; it then carries no direction and weighs 0.
-                w = np.divide(centered_n[idx], lam_sq, out=np.zeros(idx.size), where=lam_sq > 0)
-            grad += (sigma * s * w).astype(np.float32) @ eps
-            w_sum += float(w.sum())
-            weights_n[idx] = w
-            lambda_sq_n[idx] = lam_sq
-            lambda_dot_nu_n[idx] = sigma * s * eps_nu - nu_sq
-        if nu is not None:
-            grad -= w_sum * nu
-            nu_updates.append(int(u_k))
-            nu_coefs.append(w_sum)
+    if nu_gd is not None:
+        w_sum_g = np.bincount(group_sorted, weights=weights_n[order], minlength=group_updates.size)
+        for k in np.flatnonzero(has_nu).tolist():
+            grad -= w_sum_g[k] * nu_gd[k]
+            nu_updates.append(int(group_updates[k]))
+            nu_coefs.append(float(w_sum_g[k]))
     grad /= n
 
     delayed = n - n_current

@@ -159,13 +159,15 @@ def run(method, results, thetas, noise, sigma=SIGMA, window=None, **kw):
     )
 
 
-@pytest.mark.parametrize("chunk_elements", [None, 64])
+# None: the whole batch in one chunk; 64: one row per chunk (d = 37); 259: seven rows, so
+# chunks cut through the groups of results of one θ and one chunk holds several groups
+@pytest.mark.parametrize("chunk_elements", [None, 64, 259])
 @pytest.mark.parametrize("method", METHODS)
 def test_matches_per_sample_reference(
     method: str, chunk_elements: int | None, noise: NoiseTable, monkeypatch
 ) -> None:
     d = 37
-    if chunk_elements is not None:  # a single row per chunk: exercises the chunk loop
+    if chunk_elements is not None:
         monkeypatch.setattr(estimators, "CHUNK_ELEMENTS", chunk_elements)
     rng = np.random.default_rng(1)
     thetas = theta_history(rng, d, updates=9, step=0.1)
@@ -774,8 +776,9 @@ def test_running_scale_divides_by_the_spread_of_the_window(noise: NoiseTable) ->
     assert batch.running_scale_factor == 1.0
     assert window.running_scale_factor < 1.0  # the window is wider: smaller weights
     np.testing.assert_allclose(window.weights_n, batch.weights_n * window.running_scale_factor)
-    # the step accumulates in float32
-    np.testing.assert_allclose(window.grad, batch.grad * window.running_scale_factor, rtol=1e-5)
+    # the step accumulates in float32: equal to ~1e-6 of its largest component
+    scaled = batch.grad * window.running_scale_factor
+    np.testing.assert_allclose(window.grad, scaled, rtol=0, atol=1e-5 * np.abs(scaled).max())
     # each weight is (R_i − b) / spread over ‖σε_i‖²
     lam_sq = window.lambda_sq_n
     np.testing.assert_allclose(window.weights_n * lam_sq, (rewards - baseline) / spread)
