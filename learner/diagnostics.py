@@ -47,6 +47,14 @@ def _mean(x: np.ndarray) -> float | None:
     return float(x.mean()) if x.size else None
 
 
+def _pearson(x: np.ndarray, y: np.ndarray) -> float:
+    """Pearson's r of two non-constant float64 vectors (np.corrcoef's figure, without its
+    2×2 covariance matrix: a tenth of the cost at a batch of 20)."""
+    dx, dy = x - x.mean(), y - y.mean()
+    r = float(dx @ dy / np.sqrt((dx @ dx) * (dy @ dy)))
+    return max(-1.0, min(1.0, r))
+
+
 def batch_diagnostics(
     batch: Sequence[Result],
     est: Estimate,
@@ -65,7 +73,7 @@ def batch_diagnostics(
     used = cur if est.method != "dfd" else np.ones(len(batch), bool)
     corr = None
     if reward_n.size > 1 and np.ptp(stale_n) > 0 and np.ptp(reward_n) > 0:
-        corr = float(np.corrcoef(stale_n.astype(np.float64), reward_n)[0, 1])
+        corr = _pearson(stale_n.astype(np.float64), reward_n)
     out: dict[str, float | bool | None] = {
         "batch_return_mean": _mean(reward_n),
         "batch_return_max": float(reward_n.max()) if reward_n.size else None,
@@ -93,11 +101,11 @@ def batch_diagnostics(
     if est.method == "dfd" and est.delayed:
         d = est.grad.shape[0]
         ref = (window.get(update) if theta_u is None else theta_u).astype(np.float64)
-        norms = {}
-        for u_i in np.unique(update - stale_n[~cur]).tolist():
-            norms[u_i] = float(np.linalg.norm(ref - window.get(int(u_i))))
-        nu_n = np.array([norms[update - s] for s in stale_n[~cur].tolist()])
-        out["nu_over_sigma_eps"] = float(nu_n.mean() / (sigma * np.sqrt(d)))
+        # ‖ν‖ once per older θ, then counted by how many delayed results it has
+        stale_k, count_k = np.unique(stale_n[~cur], return_counts=True)
+        nu_kd = ref - np.stack([window.get(int(update - s)) for s in stale_k.tolist()])
+        norm_k = np.sqrt(np.einsum("ij,ij->i", nu_kd, nu_kd))
+        out["nu_over_sigma_eps"] = float((norm_k @ count_k) / count_k.sum() / (sigma * np.sqrt(d)))
         w_abs = np.abs(est.weights_n)
         total = float(w_abs.sum())
         if total > 0:
