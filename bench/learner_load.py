@@ -66,6 +66,8 @@ class Config:
 CONFIGS = {
     # Hopper-v5 with the paper's 64-64 gaussian-mlp: d = 5,318.
     "hopper40": Config("hopper40", "Hopper-v5", "64,64", 40, 5318, 11, 3),
+    # N = 160: the default N for 1,024 one-env workers (max(20, E / 6.4)).
+    "hopper160": Config("hopper160", "Hopper-v5", "64,64", 160, 5318, 11, 3),
     # The same d with N = 400: ≥ 100k records/s used needs 250 updates/s.
     "hopper400": Config("hopper400", "Hopper-v5", "64,64", 400, 5318, 11, 3),
     # Ant-v5 (105 observations with contact forces, 8 actions), 64-64: d = 11,984, N = 400 as in
@@ -74,6 +76,7 @@ CONFIGS = {
 }
 DEFAULT_RATES = {
     "hopper40": "5000,20000,40000",
+    "hopper160": "50000,100000",
     "hopper400": "50000,100000",
     "ant400": "20000,50000,100000",
 }
@@ -238,7 +241,9 @@ def run_cpu(a: argparse.Namespace) -> None:
         offsets = rng.integers(0, a.noise_size - cfg.d, size=n, endpoint=True)
         seeds = np.where(rng.random(n) < 0.5, offsets, -(offsets + 1)).tolist()
         rewards = rng.normal(size=n).tolist()
-        rs = [Result(rw, sd, 1, learner.update) for rw, sd in zip(rewards, seeds, strict=True)]
+        # --staleness S: each record of one of the last S + 1 θs, as a batch from many workers is
+        updates = np.maximum(0, learner.update - rng.integers(0, a.staleness + 1, size=n)).tolist()
+        rs = [Result(rw, sd, 1, u) for rw, sd, u in zip(rewards, seeds, updates, strict=True)]
         payloads = [encode_results(rs[j : j + m]) for j in range(0, n, m)]
         c0 = clock()
         if block:  # as the loop does: everything drained before an update, as one block
@@ -286,6 +291,7 @@ def cpu_table(a: argparse.Namespace, variants: list[tuple[str, Path | None]]) ->
                 ["taskset", "-c", str(a.learner_cpu), sys.executable, __file__, "_cpu",
                  "--config", name, "--rounds", str(rounds), "--per-message",
                  str(a.per_message), "--noise-size", str(a.noise_size),
+                 "--staleness", str(a.staleness),
                  *(["--per-message-ingest"] if a.per_message_ingest else [])],
                 env=env, check=True, capture_output=True, text=True,
             ).stdout  # fmt: skip
@@ -468,7 +474,7 @@ def main() -> None:
     if len(sys.argv) > 1 and sys.argv[1] == "_cpu":
         p = argparse.ArgumentParser()
         p.add_argument("--config")
-        for name in ("rounds", "per-message", "noise-size"):
+        for name in ("rounds", "per-message", "noise-size", "staleness"):
             p.add_argument(f"--{name}", type=int)
         p.add_argument("--per-message-ingest", action="store_true")
         run_cpu(p.parse_args(sys.argv[2:]))
@@ -494,6 +500,12 @@ def main() -> None:
     p.add_argument("--json", type=Path, help="also write the rows here")
     p.add_argument("--cpu", action="store_true", help="only the CPU cost per record and per update")
     p.add_argument("--cpu-rounds", type=int, default=1500, help="updates timed at N = 40")
+    p.add_argument(
+        "--staleness",
+        type=int,
+        default=0,
+        help="--cpu: records of the last S + 1 θs, uniformly (0: all of θ_u)",
+    )
     p.add_argument(
         "--per-message-ingest",
         action="store_true",
