@@ -60,6 +60,8 @@ NOT_A_VARIANT = frozenset(
         "sim-step-s-by-k",
         "sim-update-base-s",
         "sim-update-per-result-s",
+        "sim-ingest-per-message-s",
+        "sim-ingest-per-result-s",
     }
 )
 """config.toml keys whose differences do not make two runs different configurations."""

@@ -4,8 +4,9 @@ W workers × K lockstep envs are simulated by W real :class:`~dfd.worker.engine.
 (the same envs, policies, noise table and random streams as `dfd-worker`) and one real
 :class:`~dfd.learner.service.Learner` (batcher, estimator, optimizer, θ window, normalizer,
 evaluation bookkeeping). Only time is simulated: each worker's lockstep step takes
-``cost.step_s(K) × speed_w`` virtual seconds, every message takes ``cost.latency_s``, and each
-update occupies the learner for ``cost.update_s(N)``. Events run in virtual-time order (a
+``cost.step_s(K) × speed_w`` virtual seconds, every message takes ``cost.latency_s``, each
+update occupies the learner for ``cost.update_s(N)`` and each message it takes in for
+``cost.ingest_s(records)``. Events run in virtual-time order (a
 discrete-event simulation), so the learner sees results in the order a cluster of that speed would
 deliver them, and each worker starts its episodes on the newest θ that would have reached it.
 
@@ -16,8 +17,10 @@ What is modelled as in the services (learner/service.py, worker/service.py):
   updates)``, the worker service's rule, together in one message; observation statistics when
   the engine says they are due (``Engine.obs_stats_due``: every ``obs_stat_every_s``, and sooner
   by their count), status (busy, envs) every 2 s;
-- the learner takes in every message that arrived before it is free, then updates while a batch
-  is ready, exactly the order of its loop; θ_{u+1} leaves it ``update_s`` after the batch was taken;
+- the learner works in passes, as its loop does: when it is free (or, idle, when a message
+  arrives) it takes in every message that had arrived by then, which keeps it busy for their
+  ingest cost, then updates if a batch is ready; messages that arrive meanwhile wait for the
+  next pass. θ_{u+1} leaves it ``update_s`` after the batch was taken;
 - evaluation episodes run on the workers, as the θ message's ``eval_quota`` asks. One deliberate
   difference: the service asks every worker process for at least one evaluation episode (and
   with more processes than ``eval_episodes`` evaluates that much less often,
@@ -82,7 +85,11 @@ class CostModel:
     update_base_s: float = 0.5e-3
     """Learner time per update, fixed part (optimizer, θ encode and publish, metrics)."""
     update_per_result_s: float = 20e-6
-    """Learner time per result in the batch (ingest, ε gather, estimator)."""
+    """Learner time per result in the batch (ε gather, estimator)."""
+    ingest_per_message_s: float = 0.0
+    """Learner time per message taken in (decode, sender and type checks), whatever it holds."""
+    ingest_per_result_s: float = 0.0
+    """Learner time per record a results message holds (validation, batcher, worker figures)."""
     latency_s: float = 1e-3
     """One-way message latency, learner ↔ worker."""
     speed_spread: float = 0.1
@@ -107,6 +114,10 @@ class CostModel:
 
     def update_s(self, n: int) -> float:
         return self.update_base_s + self.update_per_result_s * n
+
+    def ingest_s(self, records: int) -> float:
+        """Learner time to take in one message of `records` results (0 for other messages)."""
+        return self.ingest_per_message_s + self.ingest_per_result_s * records
 
     @classmethod
     def from_file(cls, path: Path | str, **override) -> CostModel:
@@ -216,13 +227,65 @@ def measure_update_s(
     return max(0.0, t0_ - per * n0), per
 
 
+def measure_ingest_s(
+    opts: LearnerOptions, sizes=(1, 16), records: int = 4000, repeats: int = 15
+) -> tuple[float, float]:
+    """(per-message, per-record) seconds the learner spends taking in results messages, by a fit
+    over drains of about `records` records in messages of `sizes` records, taken in as the loop
+    does (one drain as one block, `Learner.ingest_result_messages`) by a fresh learner, no more
+    than its batcher keeps pending. Zenoh's receive path (its thread handing each sample to the
+    inbox) is not included; bench/learner_load.py measures the learner with it."""
+    from dfd.protocol.keys import Keys
+    from dfd.protocol.records import encode_results
+
+    obs_dim, act_dim, max_steps = _env_facts(opts.env)
+    o = dataclasses.replace(opts, eval_episodes=0, study_delay=0, study_delayed_fraction=0.0)
+    rng = np.random.default_rng(0)
+    out = []
+    for m in sizes:
+        times = []
+        for _ in range(repeats):
+            learner = Learner.create(o, obs_dim, act_dim, max_steps)
+            key = Keys(o.run_id).results_for(learner.incarnation, "w0")
+            d = learner.spec.num_params
+            messages = max(1, min(records, learner.batcher.max_pending) // m)
+            payloads = [
+                (
+                    key,
+                    encode_results(
+                        [
+                            Result(float(rng.normal()), learner.noise.sample_offset(rng, d), 10, 0)
+                            for _ in range(m)
+                        ]
+                    ),
+                )
+                for _ in range(messages)
+            ]
+            t0 = time.perf_counter()
+            learner.ingest_result_messages(payloads)
+            times.append((time.perf_counter() - t0) / messages)
+        out.append((m, float(np.min(times))))  # the least disturbed by other load
+    (m0, t0_), (m1, t1_) = out
+    per = max(0.0, (t1_ - t0_) / (m1 - m0))
+    return max(0.0, t0_ - per * m0), per
+
+
 def calibrate(opts: SimOptions, ks: tuple[int, ...] | None = None, **cost_kw) -> CostModel:
-    """A cost model measured on this machine: step cost for K (and the K given), update cost."""
+    """A cost model measured on this machine: step cost for K (and the K given), update cost,
+    ingest cost."""
     lo = opts.learner
     ks = tuple(sorted(set(ks or ()) | {opts.k}))
     steps = {k: measure_step_s(lo.env, k, lo.resolved_policy, tuple(lo.hidden)) for k in ks}
     base, per = measure_update_s(lo)
-    return CostModel(step_s_by_k=steps, update_base_s=base, update_per_result_s=per, **cost_kw)
+    msg, rec = measure_ingest_s(lo)
+    return CostModel(
+        step_s_by_k=steps,
+        update_base_s=base,
+        update_per_result_s=per,
+        ingest_per_message_s=msg,
+        ingest_per_result_s=rec,
+        **cost_kw,
+    )
 
 
 # ====================================================================== the simulation
@@ -313,34 +376,47 @@ class VirtualCluster:
         self._pubs.append((arrive, msg, plain, chosen))
         self._pub_times.append(arrive)
 
-    def _ingest(self, t: float, kind: str, payload: object) -> None:
+    def _ingest(self, t: float, kind: str, payload: object) -> float:
+        """Take in one message; returns its cost in learner time."""
         lr = self.learner
         if kind == "results":
             key, results = payload
             lr.ingest_records(key, results, t)
-        elif kind == "obs":
+            return self.cost.ingest_s(len(results))
+        if kind == "obs":
             lr.obs_stat.merge(payload)
         else:
             key, status = payload
             lr.ingest_status(key, status, t)
+        return self.cost.ingest_s(0)
 
     def _advance_learner(self, t: float) -> None:
+        """Run the learner's passes that begin by virtual time `t` (no message sent after `t`
+        can reach it before then). A pass begins when the learner is free and has work (a
+        ready batch, or messages waiting), or, idle, when the next message arrives; it takes
+        in the messages that had arrived by then (those arriving exactly when a busy learner
+        frees up wait, as a pass's drain comes after its update) and then makes one update if
+        a batch is ready. An update's results and θ follow from what was taken in, so a pass
+        is run whole even when it ends after `t`."""
         lr = self.learner
         arrivals = self._arrivals
         while True:
+            free = max(self._free_at, self._lt)
             ta = arrivals[0][0] if arrivals else math.inf
-            if lr.budget_left > 0 and lr.ready():
-                s = max(self._free_at, self._lt)
-                if s <= ta and s <= t:
-                    self._update(s)
-                    continue
-            if ta <= t:
-                _, _, kind, payload = heapq.heappop(arrivals)
+            ready = lr.budget_left > 0 and lr.ready()
+            idle = not ready and ta >= free  # then the next message starts the pass
+            start = ta if idle else free
+            if start > t:
+                return
+            while arrivals and (arrivals[0][0] < start or (idle and arrivals[0][0] == start)):
+                ta, _, kind, payload = heapq.heappop(arrivals)
                 self._lt = max(self._lt, ta)
-                self._ingest(ta, kind, payload)
+                cost = self._ingest(ta, kind, payload)
+                if cost:
+                    self._free_at = max(self._free_at, self._lt) + cost
                 self._evals += [(u, mean) for u, mean, _n in lr.completed_evals()]
-                continue
-            return
+            if lr.budget_left > 0 and lr.ready():
+                self._update(max(self._free_at, self._lt))
 
     def _update(self, s: float) -> None:
         lr = self.learner
@@ -468,6 +544,8 @@ def sim_toml(opts: SimOptions, cost: CostModel) -> str:
         f"sim-speed-spread = {cost.speed_spread!r}",
         f"sim-update-base-s = {cost.update_base_s!r}",
         f"sim-update-per-result-s = {cost.update_per_result_s!r}",
+        f"sim-ingest-per-message-s = {cost.ingest_per_message_s!r}",
+        f"sim-ingest-per-result-s = {cost.ingest_per_result_s!r}",
         "sim-step-s-by-k = { "
         + ", ".join(f'"{k}" = {v!r}' for k, v in sorted(cost.step_s_by_k.items()))
         + " }",

@@ -69,6 +69,14 @@ def test_cost_model_round_trips_through_its_file(tmp_path: Path) -> None:
     path.write_text(json.dumps(cost.to_dict()))
     assert CostModel.from_file(path) == cost
     assert CostModel.from_file(path, latency_s=0.5).latency_s == 0.5
+    with_ingest = _cost(ingest_per_message_s=5e-6, ingest_per_result_s=1e-6)
+    path.write_text(json.dumps(with_ingest.to_dict()))
+    assert CostModel.from_file(path) == with_ingest
+    assert with_ingest.ingest_s(4) == pytest.approx(9e-6)
+    # a file from before ingest was costed: taking messages in is free, as it was
+    old = {k: v for k, v in cost.to_dict().items() if not k.startswith("ingest")}
+    path.write_text(json.dumps(old))
+    assert CostModel.from_file(path).ingest_s(100) == 0.0
 
 
 # ---------------------------------------------------------------------- the clock
@@ -150,9 +158,9 @@ def test_results_reach_the_learner_in_virtual_time_order(tmp_path: Path) -> None
     seen: list[float] = []
     ingest = cluster._ingest
 
-    def spy(t: float, kind: str, payload: object) -> None:
+    def spy(t: float, kind: str, payload: object) -> float:
         seen.append(t)
-        ingest(t, kind, payload)
+        return ingest(t, kind, payload)
 
     cluster._ingest = spy  # type: ignore[method-assign]
     cluster.run(tmp_path / "o")
@@ -163,6 +171,67 @@ def test_results_reach_the_learner_in_virtual_time_order(tmp_path: Path) -> None
     # the learner is busy for update_s (1 ms here) per update: publications are that far apart
     gaps = [b - a for a, b in zip(walls, walls[1:], strict=False)]
     assert min(gaps) >= 0.0009
+
+
+def _spied_run(tmp_path: Path, name: str, cost: CostModel) -> tuple[list, list, dict]:
+    """A run of 4 workers whose ingests [(t, cost)] and updates [(start, done, ingests before
+    it)] are recorded."""
+    opts = SimOptions(
+        learner=_opts(tmp_path, name, total_timesteps=10_000), workers=4, envs_per_worker=4
+    )
+    cluster = VirtualCluster(opts, cost)
+    ingests: list[tuple[float, float]] = []
+    updates: list[tuple[float, float]] = []
+    ingest, update = cluster._ingest, cluster._update
+
+    def ingest_spy(t: float, kind: str, payload: object) -> float:
+        c = ingest(t, kind, payload)
+        ingests.append((t, c))
+        return c
+
+    def update_spy(s: float) -> None:
+        update(s)
+        updates.append((s, cluster._free_at, len(ingests)))
+
+    cluster._ingest = ingest_spy  # type: ignore[method-assign]
+    cluster._update = update_spy  # type: ignore[method-assign]
+    return ingests, updates, cluster.run(tmp_path / name)
+
+
+def test_taking_messages_in_keeps_the_learner_busy(tmp_path: Path) -> None:
+    """Each message costs the learner ingest_s of its records: between two updates it is busy
+    for at least the messages it took in, and an update waits for its pass's drain."""
+    per_message = 0.5e-3
+    cost = _cost(speed_spread=0.0, ingest_per_message_s=per_message, ingest_per_result_s=0.1e-3)
+    ingests, updates, summary = _spied_run(tmp_path, "busy", cost)
+    assert len(updates) > 10
+    assert all(c >= per_message for _, c in ingests)
+    for (_, done, a), (start, _, b) in zip(updates, updates[1:], strict=False):
+        assert b > a  # every pass takes something in
+        assert start >= done + sum(c for _, c in ingests[a:b]) - 1e-12
+        assert all(t <= start for t, _ in ingests[a:b])  # nothing from after the update began
+    free = _spied_run(tmp_path, "free", _cost(speed_spread=0.0))
+    assert all(c == 0.0 for _, c in free[0])
+    # the same env steps: the learner, not the workers, is what the cost slowed
+    free_gaps = [b[0] - a[1] for a, b in zip(free[1], free[1][1:], strict=False)]
+    gaps = [b[0] - a[1] for a, b in zip(updates, updates[1:], strict=False)]
+    assert sum(gaps) / len(gaps) > sum(free_gaps) / len(free_gaps) + per_message
+
+
+def test_a_learner_slower_than_its_messages_still_updates(tmp_path: Path) -> None:
+    """Messages cost more than the time between them: every pass drains only what had arrived
+    when it began, so updates go on (fewer of them, on staler results) instead of the learner
+    draining forever."""
+    cost = _cost(speed_spread=0.0, ingest_per_message_s=20e-3)
+    ingests, updates, summary = _spied_run(tmp_path, "slow", cost)
+    busy = sum(c for _, c in ingests)
+    assert busy > summary["wall_s"] / 2  # the learner spends most of the run taking messages in
+    assert len(updates) >= 3
+    assert summary["timesteps"] >= 10_000
+    rows = [r for r in _rows(tmp_path / "slow") if "mean_staleness" in r]
+    free = _spied_run(tmp_path, "free", _cost(speed_spread=0.0))[1]
+    assert len(updates) < len(free)
+    assert max(r["mean_staleness"] for r in rows) > 0
 
 
 # ---------------------------------------------------------------------- the run directory
