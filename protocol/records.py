@@ -343,6 +343,19 @@ def result_fields(data: bytes) -> tuple[tuple, tuple, tuple, tuple] | None:
         obj = unpack_strict(bytes(data), "result batch", max_array_len=MAX_BATCH_RECORDS)
     except ProtocolError:
         return None
+    if type(obj) is list and len(obj) == 1:  # one record: the common case, checked directly
+        rec = obj[0]
+        if type(rec) is not list or len(rec) != 4:
+            return None
+        reward, seed, length, update = rec
+        if not (
+            type(reward) is float
+            and type(length) is int
+            and type(update) is int
+            and (seed is None or type(seed) is int)
+        ):
+            return None
+        return (reward,), (seed,), (length,), (update,)
     if not (type(obj) is list and obj and set(map(type, obj)) == {list}):
         return None
     try:

@@ -334,6 +334,11 @@ def test_columns_decode_exactly_what_decode_results_does(data: bytes) -> None:
         [[1.0, 2, 1, 1], "abcd"],  # a string is not a record
         [[math.nan, 2, 1, 1]],
         [[1.0, 2.0, 1, 1]],  # float seed
+        [[1.0, True, 1, 1]],  # bool seed (one record: the direct type checks)
+        [[1.0, 2, 1, False]],  # bool update
+        [[1.0, 2, 1.0, 1]],  # float length
+        [[1.0, 2, 1, 1, 5]],  # five fields
+        [[]],  # an empty record
         [1.0, 2, 1, 1],  # a bare record
         [[3, None, 1, 1], [2.5, -7, 4, 0]],  # int reward, evaluation record
     ],
