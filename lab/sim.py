@@ -246,7 +246,8 @@ def measure_ingest_s(
         times = []
         for _ in range(repeats):
             learner = Learner.create(o, obs_dim, act_dim, max_steps)
-            key = Keys(o.run_id).results_for(learner.incarnation, "w0")
+            # the learner reads only the incarnation and worker off a results key
+            key = Keys(o.run_id or "calibrate").results_for(learner.incarnation, "w0")
             d = learner.spec.num_params
             messages = max(1, min(records, learner.batcher.max_pending) // m)
             payloads = [

@@ -234,6 +234,18 @@ def test_a_learner_slower_than_its_messages_still_updates(tmp_path: Path) -> Non
     assert max(r["mean_staleness"] for r in rows) > 0
 
 
+def test_ingest_is_measured_for_options_without_a_run_id() -> None:
+    """`simulate` without --cost measures the cost model before any run id is chosen."""
+    from dfd.lab.sim import measure_ingest_s
+
+    opts = LearnerOptions(env=ENV, noise_size=NOISE, hidden=(8,))
+    assert opts.run_id == ""
+    per_message, per_record = measure_ingest_s(opts, records=256, repeats=2)
+    assert per_message > 0.0
+    assert per_record >= 0.0
+    assert per_message + 16 * per_record < 1e-2  # 16 records cost well under the 10 ms a message
+
+
 # ---------------------------------------------------------------------- the run directory
 
 
