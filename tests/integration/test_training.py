@@ -11,8 +11,12 @@ The policy is linear (ARS-style) with σ = 0.1: on this 4-parameter-per-action p
 σ = 0.1, five seeds of DFD each reached 1000 within 1.5·10^5 steps, and five seeds of FD and ES each
 reached 57–1000 (2.5× to 40× their first evaluation) within 6·10^4. The runs are not repeatable
 (which worker's result comes first is timing), and at those budgets 1 run in 4 fell short of the
-bars (DFD reaching 1000 only at its last evaluation; FD at 1.8× its first): the budgets are
-twice that, and 15 runs of each passed.
+bars (DFD reaching 1000 only at its last evaluation; FD at 1.8× its first): the budgets were
+twice that, and 15 runs of each passed. On a busy machine (the whole suite beside two
+simulations) ES at 1.2·10^5 once ended at 1.85× its first evaluation (52.75 against 28.5),
+where six runs beside the simulations alone ended at 2.8–3.6×: a busy machine's timing makes FD
+and ES discard more delayed results, so fewer updates come from the same timesteps. Their
+budget is 2.4·10^5.
 
 On a busy machine (load ≈ 7: two simulations and three busy loops beside the test) DFD at Adam's
 lr 0.01 climbed slowly in 2 runs of 3 (evaluations 130–170 at 300k timesteps, ~1 per update) while
@@ -40,8 +44,8 @@ from tests.integration.helpers import (
 CASES = [
     # method, budget (timesteps), required final eval return
     pytest.param("dfd", 300_000, 500.0, id="dfd"),
-    pytest.param("fd", 120_000, 40.0, id="fd"),
-    pytest.param("es", 120_000, 40.0, id="es"),
+    pytest.param("fd", 240_000, 40.0, id="fd"),
+    pytest.param("es", 240_000, 40.0, id="es"),
     pytest.param("ars", 120_000, 40.0, id="ars"),
 ]
 
