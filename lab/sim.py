@@ -144,6 +144,10 @@ class SimOptions:
     """Virtual durations; None: measured on this machine when the run starts (`calibrate`)."""
     max_virtual_s: float = float("inf")
     """Stop when virtual time passes this, budget or not."""
+    results_every_s: float = 0.0
+    """The least time between two results messages of a worker: each waits at least this long
+    after its last, on top of the worker service's rule (a study knob for a learner that asks
+    many workers to send less often; 0: the service's rule alone)."""
     start_from: Path | None = None
     """A checkpoint to continue from (a run directory's checkpoint.npz, real or simulated): θ,
     the optimizer, the normalizer, the θ window, pending results and the budget spent, as
@@ -455,7 +459,9 @@ class VirtualCluster:
             if wk.engine.counters.eval_episodes != eval_before:
                 self.eval_env_steps += sum(r.length for r in results if r.seed is None)
             wk.pending += results
-        send_every = min(RESULTS_EVERY_S, wk.update_s / RESULTS_PER_UPDATE)
+        send_every = max(
+            self.opts.results_every_s, min(RESULTS_EVERY_S, wk.update_s / RESULTS_PER_UPDATE)
+        )
         if wk.pending and t_end - wk.last_send >= send_every:
             self._send(t_end, "results", (wk.key, wk.pending))
             wk.pending = []
@@ -551,6 +557,8 @@ def sim_toml(opts: SimOptions, cost: CostModel) -> str:
         + ", ".join(f'"{k}" = {v!r}' for k, v in sorted(cost.step_s_by_k.items()))
         + " }",
     ]
+    if opts.results_every_s:
+        lines.append(f"sim-results-every-s = {opts.results_every_s!r}")
     if opts.start_from is not None:
         lines.append(f"sim-start-from = {json.dumps(str(opts.start_from))}")
     return "\n".join(lines) + "\n"

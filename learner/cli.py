@@ -146,6 +146,7 @@ _SIM_ONLY = (
     "workers",
     "speed_spread",
     "latency_ms",
+    "results_every_ms",
     "cost",
     "calibrate",
     "max_virtual_s",
@@ -207,6 +208,13 @@ def simulate(
     latency_ms: Annotated[
         float, typer.Option(help="One-way message latency learner ↔ worker, ms.")
     ] = 1.0,
+    results_every_ms: Annotated[
+        float,
+        typer.Option(
+            help="The least time between two results messages of a simulated worker, ms, on "
+            "top of the worker's own rule (0: its rule alone)."
+        ),
+    ] = 0.0,
     cost: Annotated[
         Path | None,
         typer.Option(
@@ -244,8 +252,8 @@ def simulate(
         opts.check_env()
         if workers < 1:
             raise OptionError(f"--workers must be >= 1, got {workers}")
-        if speed_spread < 0 or latency_ms < 0:
-            raise OptionError("--speed-spread and --latency-ms must be >= 0")
+        if speed_spread < 0 or latency_ms < 0 or results_every_ms < 0:
+            raise OptionError("--speed-spread, --latency-ms and --results-every-ms must be >= 0")
     except OptionError as exc:
         typer.echo(f"dfd-learner: error: {exc}", err=True)
         raise typer.Exit(2) from None
@@ -255,7 +263,11 @@ def simulate(
     from dfd.lab.sim import simulate as run_sim
 
     sim = SimOptions(
-        learner=opts, workers=workers, envs_per_worker=envs_per_worker, start_from=start_from
+        learner=opts,
+        workers=workers,
+        envs_per_worker=envs_per_worker,
+        results_every_s=results_every_ms / 1e3,
+        start_from=start_from,
     )
     if start_from is not None and not start_from.is_file():
         typer.echo(f"dfd-learner: error: --start-from {start_from}: no such file", err=True)

@@ -234,6 +234,50 @@ def test_a_learner_slower_than_its_messages_still_updates(tmp_path: Path) -> Non
     assert max(r["mean_staleness"] for r in rows) > 0
 
 
+def _sends(tmp_path: Path, name: str, results_every_s: float) -> tuple[dict, int]:
+    """Virtual send times of each worker's results messages, and the records they carried."""
+    opts = SimOptions(
+        learner=_opts(tmp_path, name, total_timesteps=10_000),
+        workers=4,
+        envs_per_worker=4,
+        results_every_s=results_every_s,
+    )
+    cluster = VirtualCluster(opts, _cost(speed_spread=0.0))
+    times: dict[str, list[float]] = {}
+    records = 0
+    send = cluster._send
+
+    def send_spy(t: float, kind: str, payload: object) -> None:
+        nonlocal records
+        if kind == "results":
+            key, results = payload
+            times.setdefault(key, []).append(t)
+            records += len(results)
+        send(t, kind, payload)
+
+    cluster._send = send_spy  # type: ignore[method-assign]
+    cluster.run(tmp_path / name)
+    return times, records
+
+
+def test_a_results_interval_spaces_each_workers_messages(tmp_path: Path) -> None:
+    """--results-every-ms: no worker sends results twice within the interval; without it the
+    worker's own rule sends more often, and the same results travel in fewer messages."""
+    floor = 0.05
+    spaced, spaced_records = _sends(tmp_path, "spaced", floor)
+    free, free_records = _sends(tmp_path, "free", 0.0)
+    assert len(spaced) == len(free) == 4
+    gaps = [b - a for ts in spaced.values() for a, b in zip(ts, ts[1:], strict=False)]
+    free_gaps = [b - a for ts in free.values() for a, b in zip(ts, ts[1:], strict=False)]
+    assert gaps and min(gaps) >= floor - 1e-12
+    assert min(free_gaps) < floor
+    per_message = spaced_records / sum(map(len, spaced.values()))
+    assert per_message > free_records / sum(map(len, free.values()))
+    config = (tmp_path / "spaced" / "config.toml").read_text()
+    assert f"sim-results-every-s = {floor!r}" in config
+    assert "sim-results-every-s" not in (tmp_path / "free" / "config.toml").read_text()
+
+
 def test_ingest_is_measured_for_options_without_a_run_id() -> None:
     """`simulate` without --cost measures the cost model before any run id is chosen."""
     from dfd.lab.sim import measure_ingest_s
