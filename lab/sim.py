@@ -144,6 +144,10 @@ class SimOptions:
     """Virtual durations; None: measured on this machine when the run starts (`calibrate`)."""
     max_virtual_s: float = float("inf")
     """Stop when virtual time passes this, budget or not."""
+    workers_per_host: int = 1
+    """Workers whose results leave together, as one host's relay would send them: one message of
+    all that host's pending results, when the worker service's rule says the worker that just
+    stepped is due (1: every worker sends its own). The hop to the relay is free."""
     results_every_s: float = 0.0
     """The least time between two results messages of a worker: each waits at least this long
     after its last, on top of the worker service's rule (a study knob for a learner that asks
@@ -297,19 +301,27 @@ def calibrate(opts: SimOptions, ks: tuple[int, ...] | None = None, **cost_kw) ->
 
 
 @dataclass
+class _Outbox:
+    """Results waiting to leave for the learner: one worker's, or one host's relay's."""
+
+    key: str
+    last_send: float = 0.0
+    pending: list[Result] = field(default_factory=list)
+
+
+@dataclass
 class _Worker:
     index: int
     engine: Engine
     step_s: float
     key: str
+    outbox: _Outbox
     theta_seen: int = -1  # index into the published θ list
     update_seen: int = -1
     update_s: float = RESULTS_EVERY_S * RESULTS_PER_UPDATE
     last_update_t: float = 0.0
-    last_send: float = 0.0
     last_obs: float = 0.0
     last_status: float = -math.inf  # the first status goes out at once, as the service's
-    pending: list[Result] = field(default_factory=list)
 
 
 class VirtualCluster:
@@ -336,6 +348,7 @@ class VirtualCluster:
         k = opts.k
         base = cost.step_s(k)
         self.workers: list[_Worker] = []
+        hosts: dict[int, _Outbox] = {}
         for w in range(opts.workers):
             engine = Engine(
                 env_id=lo.env,
@@ -347,9 +360,14 @@ class VirtualCluster:
                 seed=int(np.random.SeedSequence(lo.seed, spawn_key=(8, w)).generate_state(1)[0]),
                 antithetic=lo.method in ANTITHETIC_METHODS,
             )
-            self.workers.append(
-                _Worker(w, engine, base * math.exp(cost.speed_spread * z[w]), f"sim/worker-{w}")
-            )
+            key = f"sim/worker-{w}"
+            if opts.workers_per_host > 1:
+                h = w // opts.workers_per_host
+                outbox = hosts.setdefault(h, _Outbox(f"sim/host-{h}"))
+            else:
+                outbox = _Outbox(key)
+            step_s = base * math.exp(cost.speed_spread * z[w])
+            self.workers.append(_Worker(w, engine, step_s, key, outbox))
         # θ messages as published: (arrival time at workers, message with and without quota)
         self._pubs: list[tuple[float, ThetaMessage, ThetaMessage, frozenset[int]]] = []
         self._pub_times: list[float] = []
@@ -458,14 +476,15 @@ class VirtualCluster:
         if results:
             if wk.engine.counters.eval_episodes != eval_before:
                 self.eval_env_steps += sum(r.length for r in results if r.seed is None)
-            wk.pending += results
+            wk.outbox.pending += results
         send_every = max(
             self.opts.results_every_s, min(RESULTS_EVERY_S, wk.update_s / RESULTS_PER_UPDATE)
         )
-        if wk.pending and t_end - wk.last_send >= send_every:
-            self._send(t_end, "results", (wk.key, wk.pending))
-            wk.pending = []
-            wk.last_send = t_end
+        box = wk.outbox
+        if box.pending and t_end - box.last_send >= send_every:
+            self._send(t_end, "results", (box.key, box.pending))
+            box.pending = []
+            box.last_send = t_end
         if wk.engine.obs_stats_due(t_end - wk.last_obs, self.learner.run_config.obs_stat_every_s):
             self._send(t_end, "obs", wk.engine.take_obs_delta())
             wk.last_obs = t_end
@@ -559,6 +578,8 @@ def sim_toml(opts: SimOptions, cost: CostModel) -> str:
     ]
     if opts.results_every_s:
         lines.append(f"sim-results-every-s = {opts.results_every_s!r}")
+    if opts.workers_per_host > 1:
+        lines.append(f"sim-workers-per-host = {opts.workers_per_host}")
     if opts.start_from is not None:
         lines.append(f"sim-start-from = {json.dumps(str(opts.start_from))}")
     return "\n".join(lines) + "\n"

@@ -147,6 +147,7 @@ _SIM_ONLY = (
     "speed_spread",
     "latency_ms",
     "results_every_ms",
+    "workers_per_host",
     "cost",
     "calibrate",
     "max_virtual_s",
@@ -208,6 +209,13 @@ def simulate(
     latency_ms: Annotated[
         float, typer.Option(help="One-way message latency learner ↔ worker, ms.")
     ] = 1.0,
+    workers_per_host: Annotated[
+        int,
+        typer.Option(
+            help="Simulated workers whose results leave in one message, as a relay on their "
+            "host would send them (1: each worker sends its own)."
+        ),
+    ] = 1,
     results_every_ms: Annotated[
         float,
         typer.Option(
@@ -252,6 +260,8 @@ def simulate(
         opts.check_env()
         if workers < 1:
             raise OptionError(f"--workers must be >= 1, got {workers}")
+        if workers_per_host < 1:
+            raise OptionError(f"--workers-per-host must be >= 1, got {workers_per_host}")
         if speed_spread < 0 or latency_ms < 0 or results_every_ms < 0:
             raise OptionError("--speed-spread, --latency-ms and --results-every-ms must be >= 0")
     except OptionError as exc:
@@ -267,6 +277,7 @@ def simulate(
         workers=workers,
         envs_per_worker=envs_per_worker,
         results_every_s=results_every_ms / 1e3,
+        workers_per_host=workers_per_host,
         start_from=start_from,
     )
     if start_from is not None and not start_from.is_file():

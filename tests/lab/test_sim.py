@@ -234,13 +234,16 @@ def test_a_learner_slower_than_its_messages_still_updates(tmp_path: Path) -> Non
     assert max(r["mean_staleness"] for r in rows) > 0
 
 
-def _sends(tmp_path: Path, name: str, results_every_s: float) -> tuple[dict, int]:
-    """Virtual send times of each worker's results messages, and the records they carried."""
+def _sends(
+    tmp_path: Path, name: str, results_every_s: float, workers: int = 4, per_host: int = 1
+) -> tuple[dict, int]:
+    """Virtual send times of each sender's results messages, and the records they carried."""
     opts = SimOptions(
         learner=_opts(tmp_path, name, total_timesteps=10_000),
-        workers=4,
+        workers=workers,
         envs_per_worker=4,
         results_every_s=results_every_s,
+        workers_per_host=per_host,
     )
     cluster = VirtualCluster(opts, _cost(speed_spread=0.0))
     times: dict[str, list[float]] = {}
@@ -276,6 +279,24 @@ def test_a_results_interval_spaces_each_workers_messages(tmp_path: Path) -> None
     config = (tmp_path / "spaced" / "config.toml").read_text()
     assert f"sim-results-every-s = {floor!r}" in config
     assert "sim-results-every-s" not in (tmp_path / "free" / "config.toml").read_text()
+
+
+def test_a_hosts_workers_send_their_results_together(tmp_path: Path) -> None:
+    """--workers-per-host: one message of a host's relay carries all its workers' pending
+    results, so fewer messages carry more results each, and the learner counts them under the
+    host's key."""
+    alone, alone_records = _sends(tmp_path, "alone", 0.0, workers=8)
+    relayed, relayed_records = _sends(tmp_path, "relayed", 0.0, workers=8, per_host=4)
+    assert sorted(alone) == [f"sim/worker-{w}" for w in range(8)]
+    assert sorted(relayed) == ["sim/host-0", "sim/host-1"]
+    alone_messages = sum(map(len, alone.values()))
+    relayed_messages = sum(map(len, relayed.values()))
+    assert relayed_messages < alone_messages
+    assert relayed_records / relayed_messages > alone_records / alone_messages
+    summary = json.loads((tmp_path / "relayed" / "summary.json").read_text())
+    assert set(summary["results_by_worker"]) <= {"sim/host-0", "sim/host-1"}
+    config = (tmp_path / "relayed" / "config.toml").read_text()
+    assert "sim-workers-per-host = 4" in config
 
 
 def test_ingest_is_measured_for_options_without_a_run_id() -> None:
