@@ -149,9 +149,10 @@ class SimOptions:
     all that host's pending results, when the worker service's rule says the worker that just
     stepped is due (1: every worker sends its own). The hop to the relay is free."""
     results_every_s: float = 0.0
-    """The least time between two results messages of a worker: each waits at least this long
-    after its last, on top of the worker service's rule (a study knob for a learner that asks
-    many workers to send less often; 0: the service's rule alone)."""
+    """The least time between two results messages of a sender (a worker, or a host's relay):
+    each waits at least this long after its last, on top of the worker service's rule (a study
+    knob for a learner that asks many workers to send less often; 0: the service's rule
+    alone)."""
     start_from: Path | None = None
     """A checkpoint to continue from (a run directory's checkpoint.npz, real or simulated): θ,
     the optimizer, the normalizer, the θ window, pending results and the budget spent, as
@@ -230,9 +231,14 @@ def measure_update_s(
             learner.theta_wire(1)  # what the service publishes: a delta, or a keyframe
             times.append(time.perf_counter() - t0)
         out.append((n, float(np.min(times))))  # the least disturbed by other load
-    (n0, t0_), (n1, t1_) = out
-    per = max(0.0, (t1_ - t0_) / (n1 - n0))
-    return max(0.0, t0_ - per * n0), per
+    return _line_through(out)
+
+
+def _line_through(points: list[tuple[int, float]]) -> tuple[float, float]:
+    """(intercept, slope) of the line through two (size, seconds) points, neither below 0."""
+    (n0, t0), (n1, t1) = points
+    per = max(0.0, (t1 - t0) / (n1 - n0))
+    return max(0.0, t0 - per * n0), per
 
 
 def measure_ingest_s(
@@ -274,9 +280,7 @@ def measure_ingest_s(
             learner.ingest_result_messages(payloads)
             times.append((time.perf_counter() - t0) / messages)
         out.append((m, float(np.min(times))))  # the least disturbed by other load
-    (m0, t0_), (m1, t1_) = out
-    per = max(0.0, (t1_ - t0_) / (m1 - m0))
-    return max(0.0, t0_ - per * m0), per
+    return _line_through(out)
 
 
 def calibrate(opts: SimOptions, ks: tuple[int, ...] | None = None, **cost_kw) -> CostModel:

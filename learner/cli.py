@@ -219,8 +219,9 @@ def simulate(
     results_every_ms: Annotated[
         float,
         typer.Option(
-            help="The least time between two results messages of a simulated worker, ms, on "
-            "top of the worker's own rule (0: its rule alone)."
+            help="The least time between two results messages of a simulated worker (or of a "
+            "host, with --workers-per-host), ms, on top of the worker's own rule (0: its rule "
+            "alone)."
         ),
     ] = 0.0,
     cost: Annotated[

@@ -122,11 +122,13 @@ REF_MIN_FRACTION = Fraction(1, 5)
 CHUNK_ELEMENTS = 1 << 18
 
 
+_VECDOT = getattr(np, "vecdot", None)  # numpy >= 2.0
+
+
 def _row_sq(x: np.ndarray) -> np.ndarray:
     """‖x_i‖² of each row: numpy's vecdot (BLAS dots, ~2.5× einsum's speed at d = 5,318) where
     numpy has it (>= 2.0), einsum before."""
-    vecdot = getattr(np, "vecdot", None)
-    return vecdot(x, x) if vecdot is not None else np.einsum("ij,ij->i", x, x)
+    return _VECDOT(x, x) if _VECDOT is not None else np.einsum("ij,ij->i", x, x)
 
 
 class NoiseSource(Protocol):
