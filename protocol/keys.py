@@ -13,6 +13,12 @@ key                            declared by                carries
 ``dfd/<run>/results/<inc>/<w>``  workers (publishers)     result batches (:mod:`.records`) for
                                                           learner incarnation ``<inc>`` from
                                                           worker ``<w>``
+``dfd/<run>/relay/<inc>/<s>``  a host's rollout processes  their result batches, to the host's
+                                                          relay only (:mod:`.relay`), which sends
+                                                          them on as ``results/<inc>/<relay>``
+``dfd/<run>/relay_obs/<s>``    a host's rollout processes  their observation deltas, to the host's
+                                                          relay only, which merges them into one
+                                                          delta on ``obs_stats``
 ``dfd/<run>/obs_stats``        workers (publishers)       observation deltas (:mod:`.normalizer`)
 ``dfd/<run>/workers/<id>``     workers (liveliness)       one token per worker process
 ``dfd/<run>/status/<id>``      workers (publishers)       worker status reports
@@ -39,9 +45,13 @@ __all__ = [
     "DISCOVER_LEARNER_STATUS",
     "DISCOVER_WORKER_STATUS",
     "PREFIX",
+    "RELAY_ALL",
+    "RELAY_OBS_ALL",
     "RUN_ID_PATTERN",
     "WORKER_ID_PATTERN",
     "Keys",
+    "parse_relay_key",
+    "parse_relay_obs_key",
     "parse_results_key",
     "parse_results_key_worker",
     "run_id_of_key",
@@ -64,6 +74,12 @@ _RUN_ID = re.compile(RUN_ID_PATTERN)
 _WORKER_ID = re.compile(WORKER_ID_PATTERN)
 _INCARNATION = re.compile(r"0|[1-9][0-9]{0,18}")  # canonical decimal, one spelling per value
 _RESULTS_KEY = re.compile(rf"{PREFIX}/({RUN_ID_PATTERN})/results/([^/]*)(?:/([^/]*))?")
+_RELAY_KEY = re.compile(rf"{PREFIX}/({RUN_ID_PATTERN})/relay/([^/]*)/([0-9]{{1,5}})")
+RELAY_ALL = f"{PREFIX}/*/relay/*/*"
+"""Subscribe to this for every run's relayed batches (a host relay does, on its own router)."""
+_RELAY_OBS_KEY = re.compile(rf"{PREFIX}/({RUN_ID_PATTERN})/relay_obs/([0-9]{{1,5}})")
+RELAY_OBS_ALL = f"{PREFIX}/*/relay_obs/*"
+"""Subscribe to this for every run's relayed observation deltas (a host relay does)."""
 _RUN_KEY = re.compile(rf"{PREFIX}/({RUN_ID_PATTERN})(?:/.*)?")
 
 
@@ -112,6 +128,23 @@ def parse_results_key_worker(key: Any) -> tuple[int, str | None]:
     return _parse_incarnation(m.group(2), key), (
         None if worker is None else validate_worker_id(worker)
     )
+
+
+def parse_relay_key(key: Any) -> tuple[str, int, int]:
+    """(run id, incarnation, slot) of a host-local ``dfd/<run>/relay/<inc>/<slot>`` key."""
+    text = str(key)
+    m = _RELAY_KEY.fullmatch(text)
+    if m is None or int(m.group(3)) > 2**16 - 1:
+        raise ProtocolError(f"not a relay key (dfd/<run>/relay/<incarnation>/<slot>): {key!r}")
+    return m.group(1), _parse_incarnation(m.group(2), text), int(m.group(3))
+
+
+def parse_relay_obs_key(key: Any) -> tuple[str, int]:
+    """(run id, slot) of a host-local ``dfd/<run>/relay_obs/<slot>`` key."""
+    m = _RELAY_OBS_KEY.fullmatch(str(key))
+    if m is None or int(m.group(2)) > 2**16 - 1:
+        raise ProtocolError(f"not a relay observation key (dfd/<run>/relay_obs/<slot>): {key!r}")
+    return m.group(1), int(m.group(2))
 
 
 def run_id_of_key(key: Any) -> str:
@@ -176,6 +209,21 @@ class Keys:
         if worker_id is not None:
             return f"{self.results}/{incarnation}/{validate_worker_id(worker_id)}"
         return f"{self.results}/{incarnation}"
+
+    def relay_for(self, incarnation: int, slot: int) -> str:
+        """Where rollout process `slot` of a host puts its results for learner `incarnation`
+        when the host relays them (host-local: no learner subscribes to it)."""
+        base = self.results_for(incarnation)  # validates the incarnation
+        if isinstance(slot, bool) or not isinstance(slot, int) or not 0 <= slot <= 2**16 - 1:
+            raise ProtocolError(f"relay slot must be an int in [0, 65535], got {slot!r}")
+        return f"{self.root}/relay/{base.rsplit('/', 1)[1]}/{slot}"
+
+    def relay_obs(self, slot: int) -> str:
+        """Where rollout process `slot` of a host puts its observation deltas when the host
+        relays them (host-local)."""
+        if isinstance(slot, bool) or not isinstance(slot, int) or not 0 <= slot <= 2**16 - 1:
+            raise ProtocolError(f"relay slot must be an int in [0, 65535], got {slot!r}")
+        return f"{self.root}/relay_obs/{slot}"
 
     def incarnation_of(self, key: Any) -> int:
         """Like :func:`parse_results_key`, also requiring the key to be this run's."""

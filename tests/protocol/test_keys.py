@@ -14,7 +14,9 @@ from dfd.protocol.keys import (
     DISCOVER_CONFIG,
     DISCOVER_LEARNER_STATUS,
     DISCOVER_WORKER_STATUS,
+    RELAY_ALL,
     Keys,
+    parse_relay_key,
     parse_results_key,
     parse_results_key_worker,
     run_id_of_key,
@@ -56,6 +58,8 @@ def test_every_key_is_named_as_documented() -> None:
     assert k.learner_status == "dfd/hopper-124/learner_status"
     assert DISCOVER_LEARNER_STATUS == "dfd/*/learner_status"
     assert DISCOVER_WORKER_STATUS == "dfd/*/status/*"
+    assert k.relay_for(42, 3) == "dfd/hopper-124/relay/42/3"
+    assert RELAY_ALL == "dfd/*/relay/*/*"
 
 
 @settings(max_examples=300, deadline=None)
@@ -86,6 +90,46 @@ def test_keys_are_valid_zenoh_key_expressions_that_match_as_intended(
     assert not _ke(k.workers).intersects(_ke(k.status(worker_id)))
     other_run = Keys(run_id + "x" if len(run_id) < 64 else run_id[:-1])
     assert not _ke(k.results_all).intersects(_ke(other_run.results_for(incarnation)))
+    # a host relay's keys reach the relay only: no learner or status view subscribes to them
+    relay = _ke(k.relay_for(incarnation, 65535))
+    assert _ke(RELAY_ALL).includes(relay)
+    for sub in (k.results_all, k.status_all, k.workers, DISCOVER_WORKER_STATUS, k.obs_stats):
+        assert not _ke(sub).intersects(relay)
+    for other in (k.results_for(incarnation, worker_id), k.status(worker_id), k.theta):
+        assert not _ke(RELAY_ALL).intersects(_ke(other))
+
+
+@settings(max_examples=200, deadline=None)
+@given(run_ids, incarnations, st.integers(0, 2**16 - 1))
+def test_relay_key_round_trip(run_id: str, incarnation: int, slot: int) -> None:
+    assert parse_relay_key(Keys(run_id).relay_for(incarnation, slot)) == (
+        run_id,
+        incarnation,
+        slot,
+    )
+
+
+@pytest.mark.parametrize(
+    "key",
+    [
+        "dfd/r/relay/1/65536",
+        "dfd/r/relay/1/-1",
+        "dfd/r/relay/01/0",
+        "dfd/r/relay/1",
+        "dfd/r/relay/1/0/x",
+        "dfd/r/results/1/0",
+        "dfd/r!/relay/1/0",
+    ],
+)
+def test_malformed_relay_keys_rejected(key: str) -> None:
+    with pytest.raises(ProtocolError):
+        parse_relay_key(key)
+
+
+@pytest.mark.parametrize("slot", [-1, 65536, True, 1.0, "1"])
+def test_relay_for_rejects_bad_slots(slot: object) -> None:
+    with pytest.raises(ProtocolError):
+        Keys("r").relay_for(1, slot)  # type: ignore[arg-type]
 
 
 @settings(max_examples=200, deadline=None)
