@@ -25,6 +25,9 @@ memory and every result counted (summary.json `rejected_by_reason`, the batcher'
    message arriving at a full inbox is dropped: its records are counted as `inbox_overflow`, other
    messages as `inbox_overflow_obs` / `inbox_overflow_status`. It fills only while the loop is
    held up (a stopped process), not from a high arrival rate.
+4. A worker host's relay (`dfd-worker --relay-ms`) holds at most 65,536 results while its link
+   upstream blocks; what it drops is reported with its next message and counted here as
+   `relay_overflow`.
 """
 
 from __future__ import annotations
@@ -90,6 +93,7 @@ from dfd.protocol.records import (
     result_fields,
     split_seed,
 )
+from dfd.protocol.relay import decode_senders, relay_worker_id
 from dfd.protocol.replay import ReplayDelta, ReplayState, apply_replay, encode_replay, encode_state
 from dfd.protocol.runconfig import RunConfig, encode_run_config
 from dfd.protocol.status import (
@@ -250,6 +254,7 @@ class Learner:
         self._rlog = _RateLimitedLog()
         self._num_params = self.spec.num_params
         self._result_keys: dict[str, tuple[int, str | None]] = {}
+        self._relay_workers: dict[tuple[str, int], str] = {}
         self._fleet: tuple[float, int, dict[str, float | None]] | None = None
         # --batch-order start: per worker, the updates of its last K results (K: its envs) and
         # the oldest of them with when it was seen; a heap of those to find the fleet's oldest
@@ -307,10 +312,65 @@ class Learner:
             return False, None
         return True, worker
 
-    def ingest_results(self, key: str, payload: bytes, now: float = 0.0) -> None:
+    def ingest_results(
+        self, key: str, payload: bytes, now: float = 0.0, senders: bytes | None = None
+    ) -> None:
+        """Take in one results message; `senders` is a host relay's attachment naming whose
+        records the batch holds (:mod:`dfd.protocol.relay`), None for a worker's own message."""
         ours, worker = self._results_sender(key, now)
-        if ours:
+        if not ours:
+            return
+        if senders is None:
             self._ingest_payload(worker, payload, now)
+            return
+        try:
+            results = decode_result_columns(payload)
+        except ProtocolError as exc:
+            self._reject("malformed", str(exc), now)
+            return
+        segments = self._relay_segments(worker, senders, len(results), now)
+        if segments is None:
+            return
+        start = 0
+        for sender, n in segments:
+            self.ingest_records(sender, results.select(slice(start, start + n)), now)
+            start += n
+
+    def _relay_segments(
+        self, relay: str | None, senders: bytes, records: int, now: float
+    ) -> list[tuple[str | None, int]] | None:
+        """[(worker, records)] of a relayed batch of `records` records, in order; None (the
+        message rejected and counted) when its senders attachment does not fit the batch. The
+        results the relay dropped are counted here (``relay_overflow``)."""
+        try:
+            parsed = decode_senders(senders, records)
+            if relay is None:
+                segments: list[tuple[str | None, int]] = [(None, records)]
+            else:
+                segments = [
+                    (self._relay_worker(relay, slot), n)
+                    for slot, n in zip(parsed.slots, parsed.counts, strict=True)
+                ]
+        except ProtocolError as exc:
+            self._reject("malformed", f"relayed batch from {relay}: {exc}", now)
+            return None
+        if parsed.dropped:
+            self._reject(
+                "relay_overflow",
+                f"host relay {relay} dropped {parsed.dropped} results (its buffer was full)",
+                now,
+                parsed.dropped,
+            )
+        return segments
+
+    def _relay_worker(self, relay: str, slot: int) -> str:
+        key = (relay, slot)
+        worker = self._relay_workers.get(key)
+        if worker is None:
+            worker = relay_worker_id(relay, slot)
+            if len(self._relay_workers) < MAX_RESULT_KEYS:
+                self._relay_workers[key] = worker
+        return worker
 
     def _ingest_payload(self, worker: str | None, payload: bytes, now: float) -> None:
         try:
@@ -321,10 +381,13 @@ class Learner:
         self.ingest_records(worker, results, now)
 
     def ingest_result_messages(
-        self, messages: Sequence[tuple[str, bytes]], now: float = 0.0
+        self,
+        messages: Sequence[tuple[str, bytes] | tuple[str, bytes, bytes | None]],
+        now: float = 0.0,
     ) -> None:
-        """`ingest_results` for each (key, payload) in order, with the records of consecutive
-        well-typed batches laid end to end and taken in as one block of columns.
+        """`ingest_results` for each (key, payload[, senders]) in order, with the records of
+        consecutive well-typed batches laid end to end and taken in as one block of columns (a
+        host relay's batch as its senders' messages, one after the other).
 
         Workers send a message per episode or per lockstep step, often of one to four records,
         and what a message costs one at a time is a dozen array reductions whatever its size; a
@@ -334,7 +397,9 @@ class Learner:
         is rejected, as before.
         """
         block: list[tuple[str | None, bytes, tuple]] = []
-        for key, payload in messages:
+        for message in messages:
+            key, payload = message[0], message[1]
+            senders = message[2] if len(message) > 2 else None
             ours, worker = self._results_sender(key, now)
             if not ours:
                 continue
@@ -342,9 +407,20 @@ class Learner:
             if fields is None:  # a bare record, other types, bytes that do not unpack
                 self._ingest_block(block, now)
                 block = []
-                self._ingest_payload(worker, payload, now)
-            else:
+                if senders is None:
+                    self._ingest_payload(worker, payload, now)
+                else:
+                    self.ingest_results(key, payload, now, senders)
+            elif senders is None:
                 block.append((worker, payload, fields))
+            else:  # a host relay's batch: each sender's records as its own message
+                segments = self._relay_segments(worker, senders, len(fields[0]), now)
+                if segments is None:
+                    continue
+                start = 0
+                for sender, n in segments:
+                    block.append((sender, payload, tuple(f[start : start + n] for f in fields)))
+                    start += n
         self._ingest_block(block, now)
 
     def _ingest_block(self, block: list[tuple[str | None, bytes, tuple]], now: float) -> None:
@@ -1376,10 +1452,10 @@ def _with_run_id(opts: LearnerOptions, run_id: str) -> LearnerOptions:
 def _drain_into(learner: Learner, transport, msgs: list, now: float, kinds) -> None:
     """One inbox drain into the learner, in arrival order; each run of result messages at once."""
     RESULTS, OBS, _STATUS = kinds
-    results: list[tuple[str, bytes]] = []
+    results: list[tuple[str, bytes, bytes | None]] = []
     for m in msgs:
         if m.kind == RESULTS:
-            results.append((m.key, m.payload))
+            results.append((m.key, m.payload, m.attachment))
             continue
         if results:
             learner.ingest_result_messages(results, now)

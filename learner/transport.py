@@ -45,6 +45,7 @@ class Message:
     kind: str  # RESULTS | OBS | STATUS
     key: str
     payload: bytes
+    attachment: bytes | None = None  # a host relay's senders (dfd.protocol.relay)
 
 
 DEFAULT_INBOX_MESSAGES = 200_000
@@ -157,7 +158,15 @@ class LearnerTransport:
 
     # --------------------------------------------------------------- callbacks (Zenoh threads)
     def _on_results(self, sample: zenoh.Sample) -> None:
-        self.inbox.put(Message(RESULTS, str(sample.key_expr), sample.payload.to_bytes()))
+        attachment = sample.attachment
+        self.inbox.put(
+            Message(
+                RESULTS,
+                str(sample.key_expr),
+                sample.payload.to_bytes(),
+                None if attachment is None else attachment.to_bytes(),
+            )
+        )
 
     def _on_obs(self, sample: zenoh.Sample) -> None:
         self.inbox.put(Message(OBS, str(sample.key_expr), sample.payload.to_bytes()))

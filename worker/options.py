@@ -31,6 +31,10 @@ class WorkerOptions:
     """How --workers N > 1 reach --connect: router (this process runs a Zenoh router, the host's one
     link upstream, and the rollout processes are its clients over a unix socket, so each θ crosses
     the host's link once) or direct (every process opens its own link: N copies of each θ)."""
+    relay_ms: float = 1.0
+    """With --host-link router, the host router also relays the rollout processes' results: what
+    they sent within this many ms goes to the learner as one message, each process's share named
+    (a learner pays per message). 0: each process sends its own messages."""
     seed: int | None = None
     """Seed of the worker's random state (default: fresh entropy); process i uses seed + i."""
     wait_s: float = 0.0
@@ -51,6 +55,8 @@ class WorkerOptions:
             raise WorkerOptionError(f"--mode must be client or peer, not {self.mode!r}")
         if self.host_link not in ("router", "direct"):
             raise WorkerOptionError(f"--host-link must be router or direct, not {self.host_link!r}")
+        if not (self.relay_ms >= 0 and self.relay_ms <= 1000):
+            raise WorkerOptionError(f"--relay-ms must be in [0, 1000], got {self.relay_ms}")
         if self.wait_s < 0:
             raise WorkerOptionError(f"--wait-s must be >= 0, got {self.wait_s}")
         if not self.pause_after_s > 2.0:

@@ -28,6 +28,7 @@ from dfd.protocol.noise import NoiseTable
 from dfd.protocol.normalizer import encode_obs_delta
 from dfd.protocol.policy import PolicySpec
 from dfd.protocol.records import MAX_BATCH_RECORDS, Result, encode_results
+from dfd.protocol.relay import relay_worker_id
 from dfd.protocol.runconfig import RunConfig
 from dfd.protocol.status import WorkerStatus, encode_status
 from dfd.worker.engine import Engine, default_envs_per_proc
@@ -132,7 +133,10 @@ def run_worker(
     `via` is the way to the host router (`open_host_router`): the process is its client,
     and --connect, --mode and --zenoh-config are the router's business; None: connect directly.
     """
-    worker_id = f"{socket.gethostname()}-{os.getpid()}-{index}"
+    if via is not None and via.relay is not None:
+        worker_id = relay_worker_id(via.relay, index)  # the id the relay's messages name
+    else:
+        worker_id = f"{socket.gethostname()}-{os.getpid()}-{index}"
     seed = opts.seed + index if opts.seed is not None else int.from_bytes(os.urandom(8), "little")
     counters = WorkerCounters()
     if via is None:
@@ -146,6 +150,8 @@ def run_worker(
         }
     try:
         with open_worker_transport(**link, stop=stop, wait_s=opts.wait_s) as t:
+            if via is not None and via.relay is not None:
+                t.relay_slot = index
             keys = _wait_for_run(t, opts, stop)
             try:
                 _work(t, keys, opts, stop, worker_id, seed, counters)
@@ -429,7 +435,9 @@ def _run(opts: WorkerOptions) -> int:
         signal.signal(sig, forward)
     if opts.host_link == "direct":
         return _run_procs(opts, n_procs, None, procs, stopping)
-    with open_host_router(connect=opts.connect, config_file=opts.zenoh_config) as via:
+    with open_host_router(
+        connect=opts.connect, config_file=opts.zenoh_config, relay_every_s=opts.relay_ms / 1000
+    ) as via:
         return _run_procs(opts, n_procs, via, procs, stopping)
 
 

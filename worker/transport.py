@@ -24,6 +24,7 @@ import math
 import os
 import secrets
 import shutil
+import socket
 import tempfile
 import threading
 import time
@@ -45,11 +46,12 @@ from dfd.protocol.delta import (
     decode_theta_stream,
 )
 from dfd.protocol.errors import ProtocolError
-from dfd.protocol.keys import DISCOVER_CONFIG, Keys
+from dfd.protocol.keys import DISCOVER_CONFIG, Keys, validate_worker_id
 from dfd.protocol.noise import NoiseTable
 from dfd.protocol.replay import ReplayDelta, ReplayFollower, ReplayState, decode_replay_stream
 from dfd.protocol.runconfig import RunConfig, decode_run_config
 from dfd.protocol.zenoh_config import build_config
+from dfd.worker.relay import HostRelay
 
 log = logging.getLogger(__name__)
 
@@ -124,6 +126,7 @@ class WorkerTransport:
         self._result_pubs: dict[int, zenoh.Publisher] = {}  # by learner incarnation
         self.keys: Keys | None = None
         self.worker_id: str | None = None
+        self.relay_slot: int | None = None  # set: results go to the host relay, as this slot
         self.bad_theta = 0
         self.bad_control = 0
 
@@ -242,7 +245,8 @@ class WorkerTransport:
             self.session.liveliness().declare_token(keys.worker(worker_id)),
         ]
         block = zenoh.CongestionControl.BLOCK
-        self._pubs["obs"] = self.session.declare_publisher(keys.obs_stats, congestion_control=block)
+        obs_key = keys.obs_stats if self.relay_slot is None else keys.relay_obs(self.relay_slot)
+        self._pubs["obs"] = self.session.declare_publisher(obs_key, congestion_control=block)
         self._pubs["status"] = self.session.declare_publisher(
             keys.status(worker_id), congestion_control=zenoh.CongestionControl.DROP
         )
@@ -364,7 +368,10 @@ class WorkerTransport:
         pub = self._result_pubs.get(incarnation)
         if pub is None:
             assert self.keys is not None
-            key = self.keys.results_for(incarnation, self.worker_id)
+            if self.relay_slot is None:
+                key = self.keys.results_for(incarnation, self.worker_id)
+            else:
+                key = self.keys.relay_for(incarnation, self.relay_slot)
             pub = self.session.declare_publisher(
                 key, congestion_control=zenoh.CongestionControl.BLOCK
             )
@@ -529,6 +536,9 @@ class LocalLink:
 
     endpoint: str
     overrides: dict[str, object] = field(default_factory=dict)
+    relay: str | None = None
+    """The id of the host relay its results go through (:mod:`dfd.worker.relay`); None: each
+    process sends its own."""
 
 
 LOCAL_USER = "dfd-local"
@@ -559,13 +569,19 @@ def _local_credentials(config: zenoh.Config, sock_dir: str) -> dict[str, object]
 
 @contextmanager
 def open_host_router(
-    *, connect: tuple[str, ...], config_file: Path | None, multicast: bool = False
+    *,
+    connect: tuple[str, ...],
+    config_file: Path | None,
+    multicast: bool = False,
+    relay_every_s: float = 0.0,
 ) -> Iterator[LocalLink]:
     """Run this host's Zenoh router; yields how its rollout processes connect to it.
 
     The router opens at once and keeps connecting upstream in the background (and reconnects
     after a lost link), so a learner that is not up yet is waited for by the processes, as
-    without it. The socket's directory is removed on the way out.
+    without it. With `relay_every_s` > 0 it also relays the processes' results, one message at
+    most that often (:class:`~dfd.worker.relay.HostRelay`); on the way out the relay sends what
+    it holds before the router closes. The socket's directory is removed last.
     """
     sock_dir = _socket_dir()
     endpoint = f"{LOCAL_PROTOCOL}/{os.path.join(sock_dir, HOST_ROUTER_SOCKET)}"
@@ -573,13 +589,19 @@ def open_host_router(
         config = host_router_config(
             connect=connect, config_file=config_file, endpoint=endpoint, multicast=multicast
         )
-        link = LocalLink(endpoint, _local_credentials(config, sock_dir))
+        relay_id = validate_worker_id(f"{socket.gethostname()}-{os.getpid()}")
+        link = LocalLink(
+            endpoint, _local_credentials(config, sock_dir), relay_id if relay_every_s > 0 else None
+        )
         session = zenoh.open(config)
+        relay = None
         done = threading.Event()
         watch = threading.Thread(
             target=_watch_upstream, args=(session, connect, done), name="host-router", daemon=True
         )
         try:
+            if relay_every_s > 0:
+                relay = HostRelay(session, relay_id, relay_every_s)
             log.info(
                 "host router: %s upstream, rollout processes on %s", ",".join(connect), endpoint
             )
@@ -587,6 +609,8 @@ def open_host_router(
             yield link
         finally:
             done.set()
+            if relay is not None:
+                relay.close()
             if watch.is_alive():
                 watch.join(timeout=2.0)
             session.close()

@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 import re
 import signal
+import socket
 import subprocess
 import time
 from pathlib import Path
@@ -93,12 +94,17 @@ def rows(run_dir: Path) -> list[dict]:
     return [m for m in read_metrics(run_dir) if "workers" in m]
 
 
-@pytest.mark.parametrize(("host_link", "links"), [("router", 1), ("direct", 3)])
-def test_procs_of_a_host_share_one_link_through_its_router(tmp_path, host_link, links):
+@pytest.mark.parametrize(
+    ("host_link", "relay_ms", "links"), [("router", "1", 1), ("router", "0", 1), ("direct", "1", 3)]
+)
+def test_procs_of_a_host_share_one_link_through_its_router(tmp_path, host_link, relay_ms, links):
+    """... and with --relay-ms > 0 (the default) their results go through the router's relay:
+    the learner still counts each process's results under the id it reports its status with."""
     port = free_port()
     opts = learner_options(tmp_path, port, total_timesteps=10**9, policy="linear")
     learner = LearnerThread(opts).start()
-    proc = worker(tmp_path, f"tcp/127.0.0.1:{port}", "--workers", "3", "--host-link", host_link)
+    proc = worker(tmp_path, f"tcp/127.0.0.1:{port}", "--workers", "3", "--host-link", host_link,
+                  "--relay-ms", relay_ms)  # fmt: skip
     log = tmp_path / "worker.log"
     try:
         assert wait_for(
@@ -119,6 +125,12 @@ def test_procs_of_a_host_share_one_link_through_its_router(tmp_path, host_link, 
     assert wait_for(lambda: links_to(port) == 0, timeout=10)
     text = log.read_text()
     assert ("host router: connected to tcp/127.0.0.1" in text) == (host_link == "router"), text
+    relayed = host_link == "router" and relay_ms != "0"
+    assert ("host relay:" in text) == relayed, text
+    # a relayed process is <relay>.<slot>, the relay being the parent (<host>-<its pid>)
+    assert {w.rsplit(".", 1)[-1] for w in used} == ({"0", "1", "2"} if relayed else set(used))
+    if relayed:
+        assert {w.rsplit(".", 1)[0] for w in used} == {f"{socket.gethostname()}-{proc.pid}"}
 
 
 def test_the_host_router_goes_on_sigterm_and_its_processes_when_it_is_killed(tmp_path):

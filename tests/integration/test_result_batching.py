@@ -10,15 +10,18 @@ from __future__ import annotations
 
 import logging
 import re
+import subprocess
 
 from dfd.learner.service import Learner
 from dfd.worker.service import RESULTS_PER_UPDATE
 from tests.integration.helpers import (
     LearnerThread,
     WorkerThread,
+    cli,
     free_port,
     learner_options,
     read_summary,
+    terminate,
     wait_for,
     worker_options,
 )
@@ -83,3 +86,64 @@ def test_results_are_batched_and_all_reach_the_learner(tmp_path, caplog, monkeyp
         summary["rejected_by_reason"].values()
     )
     assert received == sent, (summary["results_by_worker"], summary["rejected_by_reason"], sent)
+
+
+RELAY_LINE = re.compile(
+    r"host relay: (\d+) results in (\d+) messages from this host's processes, sent in (\d+) "
+    r"messages; (\d+) observation deltas merged into (\d+)(.*)"
+)
+
+
+def test_a_hosts_relay_loses_nothing_on_the_way_out(tmp_path, monkeypatch):
+    """`dfd-worker --workers 2` (a host router relaying its processes' results) is stopped while
+    the run goes on: every result its processes sent went through the relay and reached the
+    learner, each under the process that sent it."""
+    created: list[Learner] = []
+    create = Learner.create
+
+    def create_and_keep(*args, **kwargs) -> Learner:
+        created.append(create(*args, **kwargs))
+        return created[-1]
+
+    monkeypatch.setattr(Learner, "create", create_and_keep)
+    port = free_port()
+    opts = learner_options(
+        tmp_path, port, total_timesteps=10**9, batch_size=20, policy="linear", eval_every=10**6
+    )
+    learner = LearnerThread(opts).start()
+    log = tmp_path / "worker.log"
+    proc = subprocess.Popen(
+        cli("dfd-worker", "--connect", f"tcp/127.0.0.1:{port}", "--run-id", "test",
+            "--workers", "2", "--envs-per-worker", "4", "--wait-s", "60"),
+        stdout=log.open("w"),
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )  # fmt: skip
+    try:
+        metrics = tmp_path / "run" / "metrics.jsonl"
+        assert wait_for(lambda: metrics.exists() and len(metrics.read_text().splitlines()) > 30,
+                        timeout=WAIT_S), log.read_text()  # fmt: skip
+        assert terminate(proc, timeout=60) == 0, log.read_text()
+        text = log.read_text()
+        sent = sum(int(m.group(2)) for m in EXIT_LINE.finditer(text))
+        (relay,) = RELAY_LINE.findall(text)
+        (running,) = created
+        wait_for(lambda: _received(running) >= sent, timeout=WAIT_S)
+    finally:
+        learner.stop_event.set()
+        assert learner.join(timeout=WAIT_S) == 0
+        if proc.poll() is None:
+            terminate(proc)
+    assert len(EXIT_LINE.findall(text)) == 2, text
+    results_in, messages_in, messages_out, obs_in, obs_out, trouble = relay
+    assert int(results_in) == sent > 100 and trouble == "", relay
+    assert int(messages_out) <= int(messages_in)
+    assert 1 <= int(obs_out) <= int(obs_in), relay
+    summary = read_summary(tmp_path / "run")
+    by_worker = summary["results_by_worker"]
+    assert sorted(w.rsplit(".", 1)[1] for w in by_worker) == ["0", "1"], by_worker
+    assert sum(by_worker.values()) + sum(summary["rejected_by_reason"].values()) == sent, (
+        by_worker,
+        summary["rejected_by_reason"],
+        sent,
+    )

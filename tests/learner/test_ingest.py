@@ -14,6 +14,7 @@ from dfd.learner.transport import RESULTS, STATUS, Inbox, Message, declared_reco
 from dfd.protocol.errors import ProtocolError
 from dfd.protocol.keys import Keys, parse_results_key_worker
 from dfd.protocol.records import Result, decode_results, encode_result, encode_results
+from dfd.protocol.relay import batch_header, encode_senders, join_batches, relay_worker_id
 
 MAX_STEPS = 50
 KEYS = Keys("ing")
@@ -260,3 +261,114 @@ def test_a_batch_with_results_max_staleness_old_updates() -> None:
     fields = learner.step()
     assert learner.update == 4 and fields["mean_staleness"] == 3.0
     assert fields["nu_over_sigma_eps"] > 0
+
+
+RELAY = "host-9-77"
+
+
+def relayed(learner: Learner, rng: np.random.Generator, update: int, count: int):
+    """`count` host relay messages (key, batch, senders) and, for each, the per-worker messages
+    it stands for (key ``<relay>.<slot>``, payload): valid batches of fresh, delayed, too stale,
+    future and evaluation records from three slots, now and then with int rewards (which the
+    block path leaves to the record-by-record decoder) or a relay-dropped count. Each slot's
+    records come in the order of their update, as a one-env worker's do (--batch-order start
+    reads that order)."""
+    d, size = learner.spec.num_params, learner.noise.size
+    for _ in range(count):
+        parts: list[tuple[int, list[Result]]] = []
+        int_rewards = rng.random() < 0.15
+        for _ in range(int(rng.integers(1, 6))):
+            rs = []
+            for _ in range(int(rng.integers(1, 8))):
+                u = max(0, update - int(rng.integers(-1, 7)))
+                seed = int(rng.integers(0, size - d)) * (1 if rng.random() < 0.5 else -1)
+                reward = float(rng.normal() * 10)
+                rs.append(
+                    Result(
+                        int(reward) if int_rewards else reward,
+                        None if rng.random() < 0.05 else seed,
+                        int(rng.integers(1, MAX_STEPS + 1)),
+                        u,
+                    )
+                )
+            parts.append((int(rng.integers(3)), rs))
+        # a one-env worker reports its episodes in the order of the θ they started on
+        for slot in range(3):
+            mine = [rs for s, rs in parts if s == slot]
+            ordered = iter(sorted((r for rs in mine for r in rs), key=lambda r: r.update))
+            for rs in mine:
+                rs[:] = [next(ordered) for _ in rs]
+        slots, counts = [], []
+        for slot, rs in parts:
+            if slots and slots[-1] == slot:
+                counts[-1] += len(rs)
+            else:
+                slots.append(slot)
+                counts.append(len(rs))
+        bodies = []
+        for _, rs in parts:
+            data = encode_results(rs)
+            n, start = batch_header(data)
+            bodies.append((n, data[start:]))
+        dropped = int(rng.integers(1, 4)) if rng.random() < 0.1 else 0
+        message = (
+            KEYS.results_for(learner.incarnation, RELAY),
+            join_batches(bodies),
+            encode_senders(slots, counts, dropped),
+        )
+        originals = [
+            (KEYS.results_for(learner.incarnation, relay_worker_id(RELAY, s)), encode_results(rs))
+            for s, rs in parts
+        ]
+        yield message, originals, dropped
+
+
+@pytest.mark.parametrize("order", ["arrival", "start", "merge"])
+@pytest.mark.parametrize("path", ["drain", "message"])
+def test_a_relayed_batch_gives_what_its_workers_own_messages_give(order: str, path: str) -> None:
+    """A host relay's batch with its senders against the same records as each worker's own
+    messages: same θ after every update, counters, pending results, and per-worker counts and
+    staleness under each worker's own id (which --batch-order start also tracks); what the
+    relay dropped is counted as relay_overflow."""
+    relay, ref = make(batch_order=order), make(batch_order=order)
+    ref.incarnation = relay.incarnation
+    rng = np.random.default_rng(21)
+    updates = dropped_total = 0
+    for round_ in range(50):
+        drain = list(relayed(relay, rng, relay.update, int(rng.integers(1, 5))))
+        if path == "drain":
+            relay.ingest_result_messages([m for m, _, _ in drain], now=float(round_))
+        else:
+            for (key, payload, senders), _, _ in drain:
+                relay.ingest_results(key, payload, now=float(round_), senders=senders)
+        ref.ingest_result_messages([o for _, os, _ in drain for o in os], now=float(round_))
+        dropped_total += sum(n for _, _, n in drain)
+        while relay.ready():
+            assert ref.ready()
+            assert relay.step() == ref.step()
+            assert relay.theta.tobytes() == ref.theta.tobytes()
+            updates += 1
+        assert not ref.ready()
+    assert updates >= 15
+    assert relay.batcher.counters() == ref.batcher.counters()
+    assert relay.batcher.pending_results() == ref.batcher.pending_results()
+    assert relay.results_by_worker == ref.results_by_worker
+    assert set(relay.results_by_worker) == {f"{RELAY}.{s}" for s in range(3)}
+    assert relay.staleness_by_worker == ref.staleness_by_worker
+    assert dropped_total > 0
+    assert relay.rejected.pop("relay_overflow") == dropped_total
+    assert relay.rejected == ref.rejected
+
+
+def test_senders_that_do_not_fit_the_batch_reject_the_message() -> None:
+    learner = make()
+    key = KEYS.results_for(learner.incarnation, RELAY)
+    d, size = learner.spec.num_params, learner.noise.size
+    batch = encode_results([Result(1.0, int(size - d - 1 - i), 3, 0) for i in range(4)])
+    for senders in (encode_senders([0], [3]), b"\x93", encode_senders([0, 1], [2, 2])[:-1]):
+        learner.ingest_result_messages([(key, batch, senders)])
+        learner.ingest_results(key, batch, senders=senders)
+    assert learner.rejected == {"malformed": 6}
+    assert not learner.results_by_worker and not learner.batcher.pending_results()
+    learner.ingest_result_messages([(key, batch, encode_senders([0, 1], [1, 3]))])
+    assert learner.results_by_worker == {f"{RELAY}.0": 1, f"{RELAY}.1": 3}
