@@ -62,18 +62,16 @@ from dfd.learner.service import (
 from dfd.learner.state import load_state, save_state
 from dfd.protocol.codec import ThetaMessage
 from dfd.protocol.noise import NoiseTable
+from dfd.protocol.normalizer import RunningStat
 from dfd.protocol.policy import PolicySpec
 from dfd.protocol.records import Result
 from dfd.protocol.runconfig import ANTITHETIC_METHODS
 from dfd.protocol.status import WorkerStatus, encode_status
 from dfd.worker.engine import Engine, default_envs_per_proc
+from dfd.worker.relay import RELAY_EVERY_S, RELAY_OBS_EVERY_S
+from dfd.worker.service import RESULTS_EVERY_S, RESULTS_PER_UPDATE, STATUS_EVERY_S
 
 log = logging.getLogger(__name__)
-
-RESULTS_EVERY_S = 0.025
-"""The worker service's longest wait before results are sent (worker/service.py)."""
-RESULTS_PER_UPDATE = 10
-STATUS_EVERY_S = 2.0
 
 
 @dataclass(frozen=True)
@@ -145,14 +143,18 @@ class SimOptions:
     max_virtual_s: float = float("inf")
     """Stop when virtual time passes this, budget or not."""
     workers_per_host: int = 1
-    """Workers whose results leave together, as one host's relay would send them: one message of
-    all that host's pending results, when the worker service's rule says the worker that just
-    stepped is due (1: every worker sends its own). The hop to the relay is free."""
+    """Workers of one host, whose results go through the host's relay as `dfd-worker --workers
+    H` sends them (dfd.worker.relay): each worker sends by the worker service's rule, to the
+    relay, which sends what it holds as one message, naming each worker's share, at most every
+    `relay_every_s` (the first after a quiet spell at once); it also merges their observation
+    deltas into one at most every RELAY_OBS_EVERY_S. The hop to the relay is free. 1: every
+    worker sends its own messages to the learner."""
+    relay_every_s: float = RELAY_EVERY_S
+    """A host relay's interval (dfd-worker --relay-ms), with workers_per_host > 1."""
     results_every_s: float = 0.0
-    """The least time between two results messages of a sender (a worker, or a host's relay):
-    each waits at least this long after its last, on top of the worker service's rule (a study
-    knob for a learner that asks many workers to send less often; 0: the service's rule
-    alone)."""
+    """The least time between two results messages of a worker: each waits at least this long
+    after its last, on top of the worker service's rule (a study knob for a learner that asks
+    many workers to send less often; 0: the service's rule alone)."""
     start_from: Path | None = None
     """A checkpoint to continue from (a run directory's checkpoint.npz, real or simulated): θ,
     the optimizer, the normalizer, the θ window, pending results and the budget spent, as
@@ -306,11 +308,21 @@ def calibrate(opts: SimOptions, ks: tuple[int, ...] | None = None, **cost_kw) ->
 
 @dataclass
 class _Outbox:
-    """Results waiting to leave for the learner: one worker's, or one host's relay's."""
+    """Results waiting to leave a worker (for the learner, or for its host's relay)."""
 
     key: str
     last_send: float = 0.0
     pending: list[Result] = field(default_factory=list)
+
+
+@dataclass
+class _Relay:
+    """A host relay: its workers' batches, (worker key, results), waiting for its next message."""
+
+    last_send: float = -math.inf
+    pending: list[tuple[str, list[Result]]] = field(default_factory=list)
+    obs: RunningStat | None = None  # its workers' observation deltas, merged
+    last_obs: float = -math.inf
 
 
 @dataclass
@@ -320,6 +332,7 @@ class _Worker:
     step_s: float
     key: str
     outbox: _Outbox
+    relay: _Relay | None = None
     theta_seen: int = -1  # index into the published θ list
     update_seen: int = -1
     update_s: float = RESULTS_EVERY_S * RESULTS_PER_UPDATE
@@ -352,7 +365,7 @@ class VirtualCluster:
         k = opts.k
         base = cost.step_s(k)
         self.workers: list[_Worker] = []
-        hosts: dict[int, _Outbox] = {}
+        hosts: dict[int, _Relay] = {}
         for w in range(opts.workers):
             engine = Engine(
                 env_id=lo.env,
@@ -364,14 +377,15 @@ class VirtualCluster:
                 seed=int(np.random.SeedSequence(lo.seed, spawn_key=(8, w)).generate_state(1)[0]),
                 antithetic=lo.method in ANTITHETIC_METHODS,
             )
-            key = f"sim/worker-{w}"
+            relay = None
             if opts.workers_per_host > 1:
-                h = w // opts.workers_per_host
-                outbox = hosts.setdefault(h, _Outbox(f"sim/host-{h}"))
+                h, slot = divmod(w, opts.workers_per_host)
+                relay = hosts.setdefault(h, _Relay())
+                key = f"sim/host-{h}.{slot}"  # the id a relayed worker has (relay_worker_id)
             else:
-                outbox = _Outbox(key)
+                key = f"sim/worker-{w}"
             step_s = base * math.exp(cost.speed_spread * z[w])
-            self.workers.append(_Worker(w, engine, step_s, key, outbox))
+            self.workers.append(_Worker(w, engine, step_s, key, _Outbox(key), relay))
         # θ messages as published: (arrival time at workers, message with and without quota)
         self._pubs: list[tuple[float, ThetaMessage, ThetaMessage, frozenset[int]]] = []
         self._pub_times: list[float] = []
@@ -410,6 +424,10 @@ class VirtualCluster:
             key, results = payload
             lr.ingest_records(key, results, t)
             return self.cost.ingest_s(len(results))
+        if kind == "relayed":  # one message: each worker's share taken in under its own id
+            for key, results in payload:
+                lr.ingest_records(key, results, t)
+            return self.cost.ingest_s(sum(len(results) for _, results in payload))
         if kind == "obs":
             lr.obs_stat.merge(payload)
         else:
@@ -486,12 +504,39 @@ class VirtualCluster:
         )
         box = wk.outbox
         if box.pending and t_end - box.last_send >= send_every:
-            self._send(t_end, "results", (box.key, box.pending))
+            if wk.relay is None:
+                self._send(t_end, "results", (box.key, box.pending))
+            else:
+                wk.relay.pending.append((box.key, box.pending))
             box.pending = []
             box.last_send = t_end
+        relay = wk.relay
+        if (
+            relay is not None
+            and relay.pending
+            and t_end - relay.last_send >= self.opts.relay_every_s
+        ):
+            # the relay sends when due; it is looked at when one of its workers steps
+            self._send(t_end, "relayed", relay.pending)
+            relay.pending = []
+            relay.last_send = t_end
         if wk.engine.obs_stats_due(t_end - wk.last_obs, self.learner.run_config.obs_stat_every_s):
-            self._send(t_end, "obs", wk.engine.take_obs_delta())
+            delta = wk.engine.take_obs_delta()
+            if relay is None:
+                self._send(t_end, "obs", delta)
+            elif relay.obs is None:
+                relay.obs = delta
+            else:
+                relay.obs.merge(delta)
             wk.last_obs = t_end
+        if (
+            relay is not None
+            and relay.obs is not None
+            and t_end - relay.last_obs >= RELAY_OBS_EVERY_S
+        ):
+            self._send(t_end, "obs", relay.obs)
+            relay.obs = None
+            relay.last_obs = t_end
         if t_end - wk.last_status >= STATUS_EVERY_S:
             status = WorkerStatus(
                 busy=1.0,
@@ -584,6 +629,7 @@ def sim_toml(opts: SimOptions, cost: CostModel) -> str:
         lines.append(f"sim-results-every-s = {opts.results_every_s!r}")
     if opts.workers_per_host > 1:
         lines.append(f"sim-workers-per-host = {opts.workers_per_host}")
+        lines.append(f"sim-relay-every-s = {opts.relay_every_s!r}")
     if opts.start_from is not None:
         lines.append(f"sim-start-from = {json.dumps(str(opts.start_from))}")
     return "\n".join(lines) + "\n"

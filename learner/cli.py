@@ -146,6 +146,7 @@ _SIM_ONLY = (
     "workers",
     "speed_spread",
     "latency_ms",
+    "relay_ms",
     "results_every_ms",
     "workers_per_host",
     "cost",
@@ -216,12 +217,17 @@ def simulate(
             "host would send them (1: each worker sends its own)."
         ),
     ] = 1,
+    relay_ms: Annotated[
+        float,
+        typer.Option(
+            help="With --workers-per-host, the host relay's interval (dfd-worker --relay-ms), ms."
+        ),
+    ] = 1.0,
     results_every_ms: Annotated[
         float,
         typer.Option(
-            help="The least time between two results messages of a simulated worker (or of a "
-            "host, with --workers-per-host), ms, on top of the worker's own rule (0: its rule "
-            "alone)."
+            help="The least time between two results messages of a simulated worker, ms, on top "
+            "of the worker's own rule (0: its rule alone)."
         ),
     ] = 0.0,
     cost: Annotated[
@@ -263,6 +269,8 @@ def simulate(
             raise OptionError(f"--workers must be >= 1, got {workers}")
         if workers_per_host < 1:
             raise OptionError(f"--workers-per-host must be >= 1, got {workers_per_host}")
+        if not relay_ms > 0:
+            raise OptionError(f"--relay-ms must be > 0, got {relay_ms}")
         if speed_spread < 0 or latency_ms < 0 or results_every_ms < 0:
             raise OptionError("--speed-spread, --latency-ms and --results-every-ms must be >= 0")
     except OptionError as exc:
@@ -279,6 +287,7 @@ def simulate(
         envs_per_worker=envs_per_worker,
         results_every_s=results_every_ms / 1e3,
         workers_per_host=workers_per_host,
+        relay_every_s=relay_ms / 1e3,
         start_from=start_from,
     )
     if start_from is not None and not start_from.is_file():

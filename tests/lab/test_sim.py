@@ -234,8 +234,19 @@ def test_a_learner_slower_than_its_messages_still_updates(tmp_path: Path) -> Non
     assert max(r["mean_staleness"] for r in rows) > 0
 
 
+_SHARES: dict[str, list[list[str]]] = {}
+"""The senders named in each relayed message of a `_sends` run, by run name."""
+_OBS: dict[str, int] = {}
+"""Observation delta messages of a `_sends` run, by run name."""
+
+
 def _sends(
-    tmp_path: Path, name: str, results_every_s: float, workers: int = 4, per_host: int = 1
+    tmp_path: Path,
+    name: str,
+    results_every_s: float,
+    workers: int = 4,
+    per_host: int = 1,
+    relay_every_s: float = 0.001,
 ) -> tuple[dict, int]:
     """Virtual send times of each sender's results messages, and the records they carried."""
     opts = SimOptions(
@@ -244,11 +255,13 @@ def _sends(
         envs_per_worker=4,
         results_every_s=results_every_s,
         workers_per_host=per_host,
+        relay_every_s=relay_every_s,
     )
     cluster = VirtualCluster(opts, _cost(speed_spread=0.0))
     times: dict[str, list[float]] = {}
     records = 0
     send = cluster._send
+    shares = _SHARES.setdefault(name, [])
 
     def send_spy(t: float, kind: str, payload: object) -> None:
         nonlocal records
@@ -256,6 +269,13 @@ def _sends(
             key, results = payload
             times.setdefault(key, []).append(t)
             records += len(results)
+        elif kind == "relayed":  # a host relay's message: [(worker key, results)]
+            host = payload[0][0].rsplit(".", 1)[0]
+            times.setdefault(host, []).append(t)
+            records += sum(len(results) for _, results in payload)
+            shares.append([key for key, _ in payload])
+        elif kind == "obs":
+            _OBS[name] = _OBS.get(name, 0) + 1
         send(t, kind, payload)
 
     cluster._send = send_spy  # type: ignore[method-assign]
@@ -282,21 +302,32 @@ def test_a_results_interval_spaces_each_workers_messages(tmp_path: Path) -> None
 
 
 def test_a_hosts_workers_send_their_results_together(tmp_path: Path) -> None:
-    """--workers-per-host: one message of a host's relay carries all its workers' pending
-    results, so fewer messages carry more results each, and the learner counts them under the
-    host's key."""
+    """--workers-per-host: each worker sends by its own rule to its host's relay, which sends what
+    it holds as one message at most every --relay-ms, naming each worker's share; fewer messages
+    carry more results each, and the learner counts them under each worker's own id."""
+    every = 0.004
     alone, alone_records = _sends(tmp_path, "alone", 0.0, workers=8)
-    relayed, relayed_records = _sends(tmp_path, "relayed", 0.0, workers=8, per_host=4)
+    relayed, relayed_records = _sends(
+        tmp_path, "relayed", 0.0, workers=8, per_host=4, relay_every_s=every
+    )
     assert sorted(alone) == [f"sim/worker-{w}" for w in range(8)]
     assert sorted(relayed) == ["sim/host-0", "sim/host-1"]
+    gaps = [b - a for ts in relayed.values() for a, b in zip(ts, ts[1:], strict=False)]
+    assert gaps and min(gaps) >= every - 1e-12
     alone_messages = sum(map(len, alone.values()))
     relayed_messages = sum(map(len, relayed.values()))
     assert relayed_messages < alone_messages
     assert relayed_records / relayed_messages > alone_records / alone_messages
+    shares = _SHARES["relayed"]
+    assert any(len(set(keys)) > 1 for keys in shares)  # several workers' results in a message
+    for keys in shares:
+        assert len({k.rsplit(".", 1)[0] for k in keys}) == 1  # of one host
+    # the relay merges its workers' observation deltas too
+    assert 0 < _OBS["relayed"] < _OBS["alone"]
     summary = json.loads((tmp_path / "relayed" / "summary.json").read_text())
-    assert set(summary["results_by_worker"]) <= {"sim/host-0", "sim/host-1"}
+    assert set(summary["results_by_worker"]) == {f"sim/host-{w // 4}.{w % 4}" for w in range(8)}
     config = (tmp_path / "relayed" / "config.toml").read_text()
-    assert "sim-workers-per-host = 4" in config
+    assert "sim-workers-per-host = 4" in config and f"sim-relay-every-s = {every!r}" in config
 
 
 def test_ingest_is_measured_for_options_without_a_run_id() -> None:
