@@ -5,7 +5,10 @@ plays the workers over real Zenoh (TCP on 127.0.0.1, client mode, like `dfd-work
 the run config, follows the θ the learner publishes, and sends valid records at a controlled
 rate: the learner's incarnation in the key, seeds at valid offsets of the noise table with random
 signs, the update of the newest θ received, length 1 (within every env's limit), random rewards,
-`--per-message` records per message spread over `--publishers` worker keys.
+`--per-message` records per message spread over `--publishers` worker keys. With `--senders S`
+each message is a host relay's instead (dfd-worker --relay-ms): its records are named as the shares
+of S rollout processes in the message's senders attachment (dfd/protocol/relay.py), which the
+learner decodes and counts per process; `--publishers` then counts relays.
 
 Reported per offered rate:
 
@@ -142,6 +145,13 @@ def run_client(a: argparse.Namespace) -> None:
                 on_theta(reply.ok)
         while newest[0] < 0:
             time.sleep(0.01)
+        attachment = None
+        if a.senders:
+            from dfd.protocol.relay import encode_senders
+
+            s = min(a.senders, a.per_message)
+            counts = [a.per_message // s + (j < a.per_message % s) for j in range(s)]
+            attachment = encode_senders(list(range(s)), counts)
         pubs = [
             session.declare_publisher(
                 keys.results_for(cfg.incarnation, f"load{w}"),
@@ -181,7 +191,10 @@ def run_client(a: argparse.Namespace) -> None:
                 i = 0
             payload = header + b"".join(p + upd for p in prefixes[i : i + m])
             i += m
-            pubs[w].put(payload)
+            if attachment is None:
+                pubs[w].put(payload)
+            else:
+                pubs[w].put(payload, attachment=attachment)
             w = (w + 1) % len(pubs)
             send_t.append(time.monotonic())
             sent += m
@@ -356,6 +369,7 @@ def run_point(
             "--port", str(port), "--run-id", run_id, "--rate", str(rate),
             "--seconds", str(a.seconds), "--per-message", str(a.per_message),
             "--publishers", str(a.publishers), "--d", str(cfg.d), "--linger", "1.0",
+            "--senders", str(a.senders),
         ]  # fmt: skip
         client = subprocess.Popen(client_cmd, stdout=subprocess.PIPE, text=True)
         # CPU of the learner over the measurement window, sampled from here.
@@ -445,6 +459,8 @@ def analyse(cfg, rate, a, log, summary, counters, cpu_window, sizes=None) -> dic
     return {
         "config": cfg.name,
         "rate": rate,
+        "per_message": log["per_message"],
+        "senders": a.senders,
         "sent": log["sent"],
         "lost": lost,
         "lost_by": lost_by,
@@ -467,7 +483,7 @@ def main() -> None:
         p = argparse.ArgumentParser()
         for name, typ in (("port", int), ("run-id", str), ("rate", float), ("seconds", float),
                           ("per-message", int), ("publishers", int), ("d", int),
-                          ("linger", float), ("seed", int)):  # fmt: skip
+                          ("linger", float), ("seed", int), ("senders", int)):  # fmt: skip
             p.add_argument(f"--{name}", type=typ, default=0)
         run_client(p.parse_args(sys.argv[2:]))
         return
@@ -486,6 +502,12 @@ def main() -> None:
     p.add_argument("--warmup", type=float, default=1.5, help="seconds not measured")
     p.add_argument("--per-message", type=int, default=16, help="records per message")
     p.add_argument("--publishers", type=int, default=8, help="worker keys the client uses")
+    p.add_argument(
+        "--senders",
+        type=int,
+        default=0,
+        help="rollout processes each message names, as a host relay's (0: a worker's own)",
+    )
     p.add_argument("--noise-size", type=int, default=2**26)
     p.add_argument("--learner-cpu", type=int, default=0)
     p.add_argument("--client-cpu", type=int, default=1)
