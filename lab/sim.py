@@ -88,6 +88,8 @@ class CostModel:
     """Learner time per message taken in (decode, sender and type checks), whatever it holds."""
     ingest_per_result_s: float = 0.0
     """Learner time per record a results message holds (validation, batcher, worker figures)."""
+    ingest_per_sender_s: float = 0.0
+    """Learner time per process a host relay's message names (its share counted apart)."""
     latency_s: float = 1e-3
     """One-way message latency, learner ↔ worker."""
     speed_spread: float = 0.1
@@ -285,6 +287,47 @@ def measure_ingest_s(
     return _line_through(out)
 
 
+def measure_sender_s(
+    opts: LearnerOptions, records: int = 16, messages: int = 250, repeats: int = 15
+) -> float:
+    """Seconds the learner spends per process a host relay's message names: drains of
+    `messages` messages of `records` records, each naming as many senders, against the same
+    messages from one worker each, taken in as the loop does; the difference per sender."""
+    from dfd.protocol.keys import Keys
+    from dfd.protocol.records import encode_results
+    from dfd.protocol.relay import encode_senders
+
+    obs_dim, act_dim, max_steps = _env_facts(opts.env)
+    o = dataclasses.replace(opts, eval_episodes=0, study_delay=0, study_delayed_fraction=0.0)
+    rng = np.random.default_rng(0)
+    best = {}
+    for senders in (0, records):
+        times = []
+        for _ in range(repeats):
+            learner = Learner.create(o, obs_dim, act_dim, max_steps)
+            key = Keys(o.run_id or "calibrate").results_for(learner.incarnation, "relay")
+            d = learner.spec.num_params
+            attachment = encode_senders(list(range(records)), [1] * records) if senders else None
+            drain = [
+                (
+                    key,
+                    encode_results(
+                        [
+                            Result(float(rng.normal()), learner.noise.sample_offset(rng, d), 10, 0)
+                            for _ in range(records)
+                        ]
+                    ),
+                    attachment,
+                )
+                for _ in range(min(messages, learner.batcher.max_pending // records))
+            ]
+            t0 = time.perf_counter()
+            learner.ingest_result_messages(drain)
+            times.append((time.perf_counter() - t0) / len(drain))
+        best[senders] = float(np.min(times))
+    return max(0.0, (best[records] - best[0]) / records)
+
+
 def calibrate(opts: SimOptions, ks: tuple[int, ...] | None = None, **cost_kw) -> CostModel:
     """A cost model measured on this machine: step cost for K (and the K given), update cost,
     ingest cost."""
@@ -299,6 +342,7 @@ def calibrate(opts: SimOptions, ks: tuple[int, ...] | None = None, **cost_kw) ->
         update_per_result_s=per,
         ingest_per_message_s=msg,
         ingest_per_result_s=rec,
+        ingest_per_sender_s=measure_sender_s(lo),
         **cost_kw,
     )
 
@@ -427,7 +471,8 @@ class VirtualCluster:
         if kind == "relayed":  # one message: each worker's share taken in under its own id
             for key, results in payload:
                 lr.ingest_records(key, results, t)
-            return self.cost.ingest_s(sum(len(results) for _, results in payload))
+            records = sum(len(results) for _, results in payload)
+            return self.cost.ingest_s(records) + self.cost.ingest_per_sender_s * len(payload)
         if kind == "obs":
             lr.obs_stat.merge(payload)
         else:
@@ -621,6 +666,7 @@ def sim_toml(opts: SimOptions, cost: CostModel) -> str:
         f"sim-update-per-result-s = {cost.update_per_result_s!r}",
         f"sim-ingest-per-message-s = {cost.ingest_per_message_s!r}",
         f"sim-ingest-per-result-s = {cost.ingest_per_result_s!r}",
+        f"sim-ingest-per-sender-s = {cost.ingest_per_sender_s!r}",
         "sim-step-s-by-k = { "
         + ", ".join(f'"{k}" = {v!r}' for k, v in sorted(cost.step_s_by_k.items()))
         + " }",

@@ -234,7 +234,8 @@ def simulate(
         Path | None,
         typer.Option(
             help="JSON cost model (step_s_by_k, update_base_s, update_per_result_s, "
-            "ingest_per_message_s, ingest_per_result_s), e.g. from --calibrate; default: "
+            "ingest_per_message_s, ingest_per_result_s, ingest_per_sender_s), e.g. from "
+            "--calibrate; default: "
             "measured on this machine before the run."
         ),
     ] = None,

@@ -141,6 +141,9 @@ FLEET_REFRESH_S = 1.0
 this often, and at once when a worker appears or changes its envs."""
 MAX_RESULT_KEYS = 100_000
 """Parsed result keys remembered (one per worker process and learner incarnation)."""
+_Sender = str | None | list[tuple[str | None, int]]
+"""Who sent a message's records: a worker id (None if the key names none), or a host relay's
+senders, [(worker, records)] in record order."""
 _FUTURE = VERDICTS.index(Verdict.FUTURE_REJECTED)
 _STALE = VERDICTS.index(Verdict.STALE_DROPPED)
 _EVALUATION = VERDICTS.index(Verdict.EVALUATION)
@@ -254,7 +257,7 @@ class Learner:
         self._rlog = _RateLimitedLog()
         self._num_params = self.spec.num_params
         self._result_keys: dict[str, tuple[int, str | None]] = {}
-        self._relay_workers: dict[tuple[str, int], str] = {}
+        self._relay_workers: dict[str, dict[int, str]] = {}  # relay -> slot -> worker id
         self._fleet: tuple[float, int, dict[str, float | None]] | None = None
         # --batch-order start: per worker, the updates of its last K results (K: its envs) and
         # the oldest of them with when it was seen; a heap of those to find the fleet's oldest
@@ -329,8 +332,12 @@ class Learner:
             self._reject("malformed", str(exc), now)
             return
         segments = self._relay_segments(worker, senders, len(results), now)
-        if segments is None:
-            return
+        if segments is not None:
+            self._ingest_relayed(segments, results, now)
+
+    def _ingest_relayed(
+        self, segments: list[tuple[str | None, int]], results: ResultColumns, now: float
+    ) -> None:
         start = 0
         for sender, n in segments:
             self.ingest_records(sender, results.select(slice(start, start + n)), now)
@@ -347,8 +354,13 @@ class Learner:
             if relay is None:
                 segments: list[tuple[str | None, int]] = [(None, records)]
             else:
+                names = self._relay_workers.get(relay)
+                if names is None:
+                    names = {}
+                    if len(self._relay_workers) < MAX_RESULT_KEYS:
+                        self._relay_workers[relay] = names
                 segments = [
-                    (self._relay_worker(relay, slot), n)
+                    (names.get(slot) or self._relay_worker(names, relay, slot), n)
                     for slot, n in zip(parsed.slots, parsed.counts, strict=True)
                 ]
         except ProtocolError as exc:
@@ -363,13 +375,9 @@ class Learner:
             )
         return segments
 
-    def _relay_worker(self, relay: str, slot: int) -> str:
-        key = (relay, slot)
-        worker = self._relay_workers.get(key)
-        if worker is None:
-            worker = relay_worker_id(relay, slot)
-            if len(self._relay_workers) < MAX_RESULT_KEYS:
-                self._relay_workers[key] = worker
+    @staticmethod
+    def _relay_worker(names: dict[int, str], relay: str, slot: int) -> str:
+        worker = names[slot] = relay_worker_id(relay, slot)  # at most 65,536 slots a relay
         return worker
 
     def _ingest_payload(self, worker: str | None, payload: bytes, now: float) -> None:
@@ -396,7 +404,7 @@ class Learner:
         with an invalid value anywhere is taken in message by message, so that message alone
         is rejected, as before.
         """
-        block: list[tuple[str | None, bytes, tuple]] = []
+        block: list[tuple[_Sender, bytes, tuple]] = []
         for message in messages:
             key, payload = message[0], message[1]
             senders = message[2] if len(message) > 2 else None
@@ -413,28 +421,27 @@ class Learner:
                     self.ingest_results(key, payload, now, senders)
             elif senders is None:
                 block.append((worker, payload, fields))
-            else:  # a host relay's batch: each sender's records as its own message
+            else:  # a host relay's batch: one entry, its records counted to each sender
                 segments = self._relay_segments(worker, senders, len(fields[0]), now)
-                if segments is None:
-                    continue
-                start = 0
-                for sender, n in segments:
-                    block.append((sender, payload, tuple(f[start : start + n] for f in fields)))
-                    start += n
+                if segments is not None:
+                    block.append((segments, payload, fields))
         self._ingest_block(block, now)
 
-    def _ingest_block(self, block: list[tuple[str | None, bytes, tuple]], now: float) -> None:
+    def _ingest_block(self, block: list[tuple[_Sender, bytes, tuple]], now: float) -> None:
+        """Take in a block of (sender, payload, fields): the sender a worker id (or None) for a
+        worker's own message, [(worker, records)] for a host relay's."""
         if not block:
             return
         if len(block) == 1:
-            worker, payload, fields = block[0]
+            sender, payload, fields = block[0]
             results = columns_from_fields(*fields)
             if results is None:
                 self._ingest_one_by_one(block, now)
+            elif type(sender) is list:
+                self._ingest_relayed(sender, results, now)
             else:
-                self.ingest_records(worker, results, now)
+                self.ingest_records(sender, results, now)
             return
-        sizes = [len(f[0]) for _, _, f in block]
         results = columns_from_fields(
             *(list(chain.from_iterable(f[j] for _, _, f in block)) for j in range(4))
         )
@@ -442,32 +449,52 @@ class Learner:
             self._ingest_one_by_one(block, now)
             return
         taken = self._take_in(results, now)
+        # who sent what, in record order: a worker's message is one share, a relay's one a sender
+        workers: list[str | None] = []
+        sizes: list[int] = []
+        for sender, _, fields in block:
+            if type(sender) is list:
+                for worker, n in sender:
+                    workers.append(worker)
+                    sizes.append(n)
+            else:
+                workers.append(sender)
+                sizes.append(len(fields[0]))
         if self.batcher.order == "start":
             ends = np.cumsum(sizes).tolist()
-            for (worker, _, _), a, b in zip(block, [0, *ends[:-1]], ends, strict=True):
+            for worker, a, b in zip(workers, [0, *ends[:-1]], ends, strict=True):
                 if worker is not None:
                     self._track_finished(worker, results.update_n[a:b], now)
         if taken is None or taken.any():
-            message_n = np.repeat(np.arange(len(block)), sizes)
+            share_n = np.repeat(np.arange(len(workers)), sizes)
             age_n = self.update - results.update_n
             window = (age_n >= 0) & (age_n <= self.opts.max_staleness)
             stale_sums = np.bincount(
-                message_n, weights=np.where(window, age_n, 0), minlength=len(block)
+                share_n, weights=np.where(window, age_n, 0), minlength=len(workers)
             )
             accepted_n = (
-                np.array(sizes)
-                if taken is None
-                else np.bincount(message_n[taken], minlength=len(block))
+                sizes if taken is None else np.bincount(share_n[taken], minlength=len(workers))
             )
-            for (worker, _, _), accepted, stale in zip(
-                block, accepted_n.tolist(), stale_sums.tolist(), strict=True
+            for worker, accepted, stale in zip(
+                workers,
+                accepted_n if taken is None else accepted_n.tolist(),
+                stale_sums.tolist(),
+                strict=True,
             ):
                 if worker is not None and accepted:
                     self._count_worker(worker, accepted, int(stale))
 
-    def _ingest_one_by_one(self, block: list[tuple[str | None, bytes, tuple]], now: float) -> None:
-        for worker, payload, _ in block:
-            self._ingest_payload(worker, payload, now)
+    def _ingest_one_by_one(self, block: list[tuple[_Sender, bytes, tuple]], now: float) -> None:
+        for sender, payload, _ in block:
+            if type(sender) is not list:
+                self._ingest_payload(sender, payload, now)
+                continue
+            try:
+                results = decode_result_columns(payload)
+            except ProtocolError as exc:
+                self._reject("malformed", str(exc), now)
+            else:
+                self._ingest_relayed(sender, results, now)
 
     def ingest_records(
         self, worker: str | None, results: ResultColumns | list[Result], now: float = 0.0

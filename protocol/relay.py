@@ -56,6 +56,9 @@ MAX_SENDERS_BYTES = 16 + 2 * MAX_BATCH_RECORDS * 4
 a msgpack uint16 (3 bytes) or less, under a few header bytes."""
 
 
+_INT = {int}
+
+
 @dataclass(frozen=True, slots=True)
 class Senders:
     """Who sent the records of a relayed batch: ``slots[j]`` the next ``counts[j]`` of them."""
@@ -93,9 +96,9 @@ def decode_senders(data: bytes, records: int) -> Senders:
         raise ProtocolError("relay senders: slots and counts must be arrays of one length")
     if not slots:
         raise ProtocolError("relay senders: a relayed batch names at least one sender")
-    if not all(type(s) is int and 0 <= s <= MAX_SLOT for s in slots):
+    if set(map(type, slots)) != _INT or not 0 <= min(slots) <= max(slots) <= MAX_SLOT:
         raise ProtocolError(f"relay senders: slots must be ints in [0, {MAX_SLOT}]")
-    if not all(type(n) is int and n >= 1 for n in counts):
+    if set(map(type, counts)) != _INT or min(counts) < 1:
         raise ProtocolError("relay senders: counts must be ints >= 1")
     total = sum(counts)
     if total != records:

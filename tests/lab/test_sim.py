@@ -173,20 +173,31 @@ def test_results_reach_the_learner_in_virtual_time_order(tmp_path: Path) -> None
     assert min(gaps) >= 0.0009
 
 
-def _spied_run(tmp_path: Path, name: str, cost: CostModel) -> tuple[list, list, dict]:
-    """A run of 4 workers whose ingests [(t, cost)] and updates [(start, done, ingests before
-    it)] are recorded."""
+_KINDS: dict[str, list[tuple[str, int]]] = {}
+"""(kind, senders named) of each message a `_spied_run` took in, by run name."""
+
+
+def _spied_run(
+    tmp_path: Path, name: str, cost: CostModel, per_host: int = 1
+) -> tuple[list, list, dict]:
+    """A run of 4 workers whose ingests [(t, kind, cost)] and updates [(start, done, ingests
+    before it)] are recorded."""
     opts = SimOptions(
-        learner=_opts(tmp_path, name, total_timesteps=10_000), workers=4, envs_per_worker=4
+        learner=_opts(tmp_path, name, total_timesteps=10_000),
+        workers=4,
+        envs_per_worker=4,
+        workers_per_host=per_host,
     )
     cluster = VirtualCluster(opts, cost)
     ingests: list[tuple[float, float]] = []
     updates: list[tuple[float, float]] = []
+    kinds = _KINDS[name] = []
     ingest, update = cluster._ingest, cluster._update
 
     def ingest_spy(t: float, kind: str, payload: object) -> float:
         c = ingest(t, kind, payload)
         ingests.append((t, c))
+        kinds.append((kind, len(payload) if kind == "relayed" else 0))
         return c
 
     def update_spy(s: float) -> None:
@@ -216,6 +227,24 @@ def test_taking_messages_in_keeps_the_learner_busy(tmp_path: Path) -> None:
     free_gaps = [b[0] - a[1] for a, b in zip(free[1], free[1][1:], strict=False)]
     gaps = [b[0] - a[1] for a, b in zip(updates, updates[1:], strict=False)]
     assert sum(gaps) / len(gaps) > sum(free_gaps) / len(free_gaps) + per_message
+
+
+def test_a_relayed_message_costs_its_message_and_each_sender_it_names(tmp_path: Path) -> None:
+    per_message, per_result, per_sender = 0.2e-3, 0.01e-3, 0.05e-3
+    cost = _cost(
+        speed_spread=0.0,
+        ingest_per_message_s=per_message,
+        ingest_per_result_s=per_result,
+        ingest_per_sender_s=per_sender,
+    )
+    ingests, _, _ = _spied_run(tmp_path, "relay-cost", cost, per_host=4)
+    relayed = [
+        (c, n) for (_, c), (kind, n) in zip(ingests, _KINDS["relay-cost"], strict=True)
+        if kind == "relayed"
+    ]  # fmt: skip
+    assert relayed and max(n for _, n in relayed) > 1
+    for c, n in relayed:
+        assert c >= per_message + n * (per_sender + per_result) - 1e-12
 
 
 def test_a_learner_slower_than_its_messages_still_updates(tmp_path: Path) -> None:
