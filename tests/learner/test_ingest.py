@@ -372,3 +372,36 @@ def test_senders_that_do_not_fit_the_batch_reject_the_message() -> None:
     assert not learner.results_by_worker and not learner.batcher.pending_results()
     learner.ingest_result_messages([(key, batch, encode_senders([0, 1], [1, 3]))])
     assert learner.results_by_worker == {f"{RELAY}.0": 1, f"{RELAY}.1": 3}
+
+
+def test_any_senders_bytes_are_taken_or_rejected_and_counted() -> None:
+    """Fuzzed senders attachments on a valid relayed batch: the learner never raises; each
+    message is either taken in whole (its senders fit the batch) or rejected as malformed."""
+    learner = make(max_staleness=50)
+    key = KEYS.results_for(learner.incarnation, RELAY)
+    d, size = learner.spec.num_params, learner.noise.size
+    rng = np.random.default_rng(9)
+    good = encode_senders([0, 1, 2], [1, 2, 1])
+    rejected = 0
+    for _ in range(200):
+        batch = encode_results(
+            [Result(float(rng.normal()), int(rng.integers(0, size - d)), 3, 0) for _ in range(4)]
+        )
+        raw = bytes(good)
+        i = int(rng.integers(0, len(raw)))
+        op = rng.integers(3)
+        if op == 0:
+            raw = raw[:i] + bytes([int(rng.integers(256))]) + raw[i + 1 :]
+        elif op == 1:
+            raw = raw[:i]
+        else:
+            raw = raw + rng.bytes(int(rng.integers(1, 8)))
+        before = dict(learner.rejected)
+        n_before = sum(learner.results_by_worker.values())
+        learner.ingest_result_messages([(key, batch, raw)])
+        if learner.rejected.get("malformed", 0) > before.get("malformed", 0):
+            rejected += 1
+            assert sum(learner.results_by_worker.values()) == n_before
+        else:
+            assert sum(learner.results_by_worker.values()) == n_before + 4
+    assert rejected > 50
