@@ -93,7 +93,7 @@ from dfd.protocol.records import (
     result_fields,
     split_seed,
 )
-from dfd.protocol.relay import decode_senders, relay_worker_id
+from dfd.protocol.relay import MAX_SLOT, decode_senders, relay_worker_id
 from dfd.protocol.replay import ReplayDelta, ReplayState, apply_replay, encode_replay, encode_state
 from dfd.protocol.runconfig import RunConfig, encode_run_config
 from dfd.protocol.status import (
@@ -141,9 +141,21 @@ FLEET_REFRESH_S = 1.0
 this often, and at once when a worker appears or changes its envs."""
 MAX_RESULT_KEYS = 100_000
 """Parsed result keys remembered (one per worker process and learner incarnation)."""
-_Sender = str | None | list[tuple[str | None, int]]
-"""Who sent a message's records: a worker id (None if the key names none), or a host relay's
-senders, [(worker, records)] in record order."""
+
+
+@dataclass(frozen=True, slots=True)
+class _Relayed:
+    """A host relay's message: slot `slots[j]` of relay `relay` sent the next `counts[j]`
+    records (the worker ``<relay>.<slot>``)."""
+
+    relay: str
+    slots: tuple[int, ...]
+    counts: tuple[int, ...]
+
+
+_Sender = str | None | _Relayed
+"""Who sent a message's records: a worker id (None if the key names none), or a host relay."""
+_REJECTED = object()
 _FUTURE = VERDICTS.index(Verdict.FUTURE_REJECTED)
 _STALE = VERDICTS.index(Verdict.STALE_DROPPED)
 _EVALUATION = VERDICTS.index(Verdict.EVALUATION)
@@ -252,12 +264,14 @@ class Learner:
         self.last_estimate = None
         self._prev_grad: tuple[int, np.ndarray] | None = None  # (update, estimate) of the last
         self.worker_status: dict[str, tuple[float, WorkerStatus]] = {}  # key: (when, last)
-        self.results_by_worker: Counter[str] = Counter()
-        self.staleness_by_worker: Counter[str] = Counter()  # Σ (update at arrival − r.update)
+        self._results_by_worker: Counter[str] = Counter()
+        self._staleness_by_worker: Counter[str] = Counter()  # Σ (update at arrival − r.update)
+        # a host relay's per-slot [accepted, staleness] not yet in the counters above
+        self._relay_tally: dict[str, np.ndarray] = {}
         self._rlog = _RateLimitedLog()
         self._num_params = self.spec.num_params
         self._result_keys: dict[str, tuple[int, str | None]] = {}
-        self._relay_workers: dict[str, dict[int, str]] = {}  # relay -> slot -> worker id
+        self._relay_names: dict[str, dict[int, str]] = {}  # relay -> slot -> worker id
         self._fleet: tuple[float, int, dict[str, float | None]] | None = None
         # --batch-order start: per worker, the updates of its last K results (K: its envs) and
         # the oldest of them with when it was seen; a heap of those to find the fleet's oldest
@@ -331,41 +345,38 @@ class Learner:
         except ProtocolError as exc:
             self._reject("malformed", str(exc), now)
             return
-        segments = self._relay_segments(worker, senders, len(results), now)
-        if segments is not None:
-            self._ingest_relayed(segments, results, now)
+        sender = self._relay_sender(worker, senders, len(results), now)
+        if sender is not _REJECTED:
+            self._ingest_relayed(sender, results, now)
 
-    def _ingest_relayed(
-        self, segments: list[tuple[str | None, int]], results: ResultColumns, now: float
-    ) -> None:
+    def _ingest_relayed(self, sender: _Sender, results: ResultColumns, now: float) -> None:
+        """A relayed batch's records, each sender's share as its own message."""
+        if type(sender) is not _Relayed:
+            self.ingest_records(sender, results, now)
+            return
         start = 0
-        for sender, n in segments:
-            self.ingest_records(sender, results.select(slice(start, start + n)), now)
+        for worker, n in zip(self._relay_workers(sender), sender.counts, strict=True):
+            self.ingest_records(worker, results.select(slice(start, start + n)), now)
             start += n
 
-    def _relay_segments(
+    def _relay_sender(
         self, relay: str | None, senders: bytes, records: int, now: float
-    ) -> list[tuple[str | None, int]] | None:
-        """[(worker, records)] of a relayed batch of `records` records, in order; None (the
+    ) -> _Sender | object:
+        """The sender of a relayed batch of `records` records from the relay its key names
+        (None: the key names no relay, so its records count to no worker); _REJECTED (the
         message rejected and counted) when its senders attachment does not fit the batch. The
         results the relay dropped are counted here (``relay_overflow``)."""
         try:
             parsed = decode_senders(senders, records)
-            if relay is None:
-                segments: list[tuple[str | None, int]] = [(None, records)]
-            else:
-                names = self._relay_workers.get(relay)
-                if names is None:
-                    names = {}
-                    if len(self._relay_workers) < MAX_RESULT_KEYS:
-                        self._relay_workers[relay] = names
-                segments = [
-                    (names.get(slot) or self._relay_worker(names, relay, slot), n)
-                    for slot, n in zip(parsed.slots, parsed.counts, strict=True)
-                ]
+            if relay is not None and relay not in self._relay_names:
+                relay_worker_id(relay, MAX_SLOT)  # its workers' ids are valid ones
+                if len(self._relay_names) >= MAX_RESULT_KEYS:
+                    relay = None  # as for result keys: no more relays remembered
+                else:
+                    self._relay_names[relay] = {}
         except ProtocolError as exc:
             self._reject("malformed", f"relayed batch from {relay}: {exc}", now)
-            return None
+            return _REJECTED
         if parsed.dropped:
             self._reject(
                 "relay_overflow",
@@ -373,12 +384,67 @@ class Learner:
                 now,
                 parsed.dropped,
             )
-        return segments
+        return None if relay is None else _Relayed(relay, parsed.slots, parsed.counts)
 
-    @staticmethod
-    def _relay_worker(names: dict[int, str], relay: str, slot: int) -> str:
-        worker = names[slot] = relay_worker_id(relay, slot)  # at most 65,536 slots a relay
-        return worker
+    def _relay_workers(self, sender: _Relayed) -> list[str]:
+        """The worker ids of a relayed message's senders, in order."""
+        names = self._relay_names[sender.relay]
+        out = []
+        for slot in sender.slots:
+            worker = names.get(slot)
+            if worker is None:
+                worker = names[slot] = f"{sender.relay}.{slot}"
+            out.append(worker)
+        return out
+
+    def _tally_relayed(self, sender: _Relayed, accepted_n: np.ndarray, stale_n: np.ndarray) -> None:
+        """Add a relayed message's per-sender accepted results and staleness to its relay's
+        tally, on arrays (folded into the per-worker counters when they are read)."""
+        slots = np.array(sender.slots)
+        tally = self._relay_tally.get(sender.relay)
+        top = int(slots.max()) + 1
+        if tally is None or tally.shape[1] < top:
+            grown = np.zeros((2, max(top, 16)), np.int64)
+            if tally is not None:
+                grown[:, : tally.shape[1]] = tally
+            tally = self._relay_tally[sender.relay] = grown
+        size = tally.shape[1]
+        tally[0] += np.bincount(slots, weights=accepted_n, minlength=size).astype(np.int64)
+        tally[1] += np.bincount(
+            slots, weights=np.where(accepted_n > 0, stale_n, 0), minlength=size
+        ).astype(np.int64)
+
+    def _fold_relay_tally(self) -> None:
+        for relay, tally in self._relay_tally.items():
+            names = self._relay_names.get(relay, {})
+            for slot in np.flatnonzero(tally[0]).tolist():
+                worker = names.get(slot) or f"{relay}.{slot}"
+                self._count_worker(worker, int(tally[0, slot]), int(tally[1, slot]))
+            tally[:] = 0
+
+    @property
+    def results_by_worker(self) -> Counter[str]:
+        """Results taken in, by the worker that sent them."""
+        if self._relay_tally:
+            self._fold_relay_tally()
+        return self._results_by_worker
+
+    @results_by_worker.setter
+    def results_by_worker(self, value: Counter[str]) -> None:
+        self._relay_tally.clear()
+        self._results_by_worker = value
+
+    @property
+    def staleness_by_worker(self) -> Counter[str]:
+        """Σ (update at arrival − r.update) of those results, by worker."""
+        if self._relay_tally:
+            self._fold_relay_tally()
+        return self._staleness_by_worker
+
+    @staleness_by_worker.setter
+    def staleness_by_worker(self, value: Counter[str]) -> None:
+        self._relay_tally.clear()
+        self._staleness_by_worker = value
 
     def _ingest_payload(self, worker: str | None, payload: bytes, now: float) -> None:
         try:
@@ -422,71 +488,75 @@ class Learner:
             elif senders is None:
                 block.append((worker, payload, fields))
             else:  # a host relay's batch: one entry, its records counted to each sender
-                segments = self._relay_segments(worker, senders, len(fields[0]), now)
-                if segments is not None:
-                    block.append((segments, payload, fields))
+                sender = self._relay_sender(worker, senders, len(fields[0]), now)
+                if sender is not _REJECTED:
+                    block.append((sender, payload, fields))
         self._ingest_block(block, now)
 
     def _ingest_block(self, block: list[tuple[_Sender, bytes, tuple]], now: float) -> None:
         """Take in a block of (sender, payload, fields): the sender a worker id (or None) for a
-        worker's own message, [(worker, records)] for a host relay's."""
+        worker's own message, a _Relayed for a host relay's."""
         if not block:
             return
-        if len(block) == 1:
+        if len(block) == 1 and type(block[0][0]) is not _Relayed:
             sender, payload, fields = block[0]
             results = columns_from_fields(*fields)
             if results is None:
                 self._ingest_one_by_one(block, now)
-            elif type(sender) is list:
-                self._ingest_relayed(sender, results, now)
             else:
                 self.ingest_records(sender, results, now)
             return
-        results = columns_from_fields(
-            *(list(chain.from_iterable(f[j] for _, _, f in block)) for j in range(4))
-        )
+        if len(block) == 1:  # a relay's message alone: its shares counted as a block's are
+            results = columns_from_fields(*block[0][2])
+        else:
+            results = columns_from_fields(
+                *(list(chain.from_iterable(f[j] for _, _, f in block)) for j in range(4))
+            )
         if results is None:  # an invalid value somewhere: find it message by message
             self._ingest_one_by_one(block, now)
             return
         taken = self._take_in(results, now)
         # who sent what, in record order: a worker's message is one share, a relay's one a sender
-        workers: list[str | None] = []
         sizes: list[int] = []
+        plain: list[tuple[int, str]] = []  # (share, worker) of the workers' own messages
+        relayed: list[tuple[int, _Relayed]] = []  # (first share, sender) of the relays'
         for sender, _, fields in block:
-            if type(sender) is list:
-                for worker, n in sender:
-                    workers.append(worker)
-                    sizes.append(n)
+            if type(sender) is _Relayed:
+                relayed.append((len(sizes), sender))
+                sizes += sender.counts
             else:
-                workers.append(sender)
+                if sender is not None:
+                    plain.append((len(sizes), sender))
                 sizes.append(len(fields[0]))
         if self.batcher.order == "start":
             ends = np.cumsum(sizes).tolist()
-            for worker, a, b in zip(workers, [0, *ends[:-1]], ends, strict=True):
-                if worker is not None:
-                    self._track_finished(worker, results.update_n[a:b], now)
+            starts = [0, *ends[:-1]]
+            for j, worker in plain:
+                self._track_finished(worker, results.update_n[starts[j] : ends[j]], now)
+            for j, sender in relayed:
+                for k, worker in enumerate(self._relay_workers(sender), j):
+                    self._track_finished(worker, results.update_n[starts[k] : ends[k]], now)
         if taken is None or taken.any():
-            share_n = np.repeat(np.arange(len(workers)), sizes)
+            shares = len(sizes)
+            share_n = np.repeat(np.arange(shares), sizes)
             age_n = self.update - results.update_n
             window = (age_n >= 0) & (age_n <= self.opts.max_staleness)
-            stale_sums = np.bincount(
-                share_n, weights=np.where(window, age_n, 0), minlength=len(workers)
-            )
+            stale_n = np.bincount(share_n, weights=np.where(window, age_n, 0), minlength=shares)
             accepted_n = (
-                sizes if taken is None else np.bincount(share_n[taken], minlength=len(workers))
+                np.array(sizes) if taken is None else np.bincount(share_n[taken], minlength=shares)
             )
-            for worker, accepted, stale in zip(
-                workers,
-                accepted_n if taken is None else accepted_n.tolist(),
-                stale_sums.tolist(),
-                strict=True,
-            ):
-                if worker is not None and accepted:
-                    self._count_worker(worker, accepted, int(stale))
+            if plain:
+                accepted, stale = accepted_n.tolist(), stale_n.tolist()
+                for j, worker in plain:
+                    if accepted[j]:
+                        self._count_worker(worker, accepted[j], int(stale[j]))
+            for j, sender in relayed:
+                k = j + len(sender.counts)
+                self._tally_relayed(sender, accepted_n[j:k], stale_n[j:k])
 
     def _ingest_one_by_one(self, block: list[tuple[_Sender, bytes, tuple]], now: float) -> None:
         for sender, payload, _ in block:
-            if type(sender) is not list:
+            if type(sender) is not _Relayed:
                 self._ingest_payload(sender, payload, now)
                 continue
             try:
@@ -554,9 +624,9 @@ class Learner:
             self.batcher.close_through(heap[0][0] - 1)
 
     def _count_worker(self, worker: str, accepted: int, staleness: int) -> None:
-        if worker in self.results_by_worker or len(self.results_by_worker) < 10_000:
-            self.results_by_worker[worker] += accepted
-            self.staleness_by_worker[worker] += staleness
+        if worker in self._results_by_worker or len(self._results_by_worker) < 10_000:
+            self._results_by_worker[worker] += accepted
+            self._staleness_by_worker[worker] += staleness
 
     def ingest_columns(self, results: ResultColumns, now: float = 0.0) -> int:
         """`ingest_result` for each record in order, on whole arrays; returns how many were taken
