@@ -36,10 +36,8 @@ def _received(learner: Learner) -> int:
     return sum(dict(learner.results_by_worker).values()) + sum(dict(learner.rejected).values())
 
 
-def test_results_are_batched_and_all_reach_the_learner(tmp_path, caplog, monkeypatch):
-    caplog.set_level(logging.INFO, logger="dfd.worker.service")
-    batch_size = 20
-    # the learner `serve` runs here, kept so that the test can see its counters
+def keep_learners(monkeypatch) -> list[Learner]:
+    """Every Learner `serve` creates from now on, kept so that a test can read its counters."""
     created: list[Learner] = []
     create = Learner.create
 
@@ -48,6 +46,13 @@ def test_results_are_batched_and_all_reach_the_learner(tmp_path, caplog, monkeyp
         return created[-1]
 
     monkeypatch.setattr(Learner, "create", create_and_keep)
+    return created
+
+
+def test_results_are_batched_and_all_reach_the_learner(tmp_path, caplog, monkeypatch):
+    caplog.set_level(logging.INFO, logger="dfd.worker.service")
+    batch_size = 20
+    created = keep_learners(monkeypatch)  # the learner `serve` runs here, for its counters
     port = free_port()
     opts = learner_options(
         tmp_path,
@@ -98,14 +103,7 @@ def test_a_hosts_relay_loses_nothing_on_the_way_out(tmp_path, monkeypatch):
     """`dfd-worker --workers 2` (a host router relaying its processes' results) is stopped while
     the run goes on: every result its processes sent went through the relay and reached the
     learner, each under the process that sent it."""
-    created: list[Learner] = []
-    create = Learner.create
-
-    def create_and_keep(*args, **kwargs) -> Learner:
-        created.append(create(*args, **kwargs))
-        return created[-1]
-
-    monkeypatch.setattr(Learner, "create", create_and_keep)
+    created = keep_learners(monkeypatch)
     port = free_port()
     opts = learner_options(
         tmp_path, port, total_timesteps=10**9, batch_size=20, policy="linear", eval_every=10**6
