@@ -59,6 +59,16 @@ def cluster(**relay_kw) -> Iterator[tuple[HostRelay, zenoh.Session, Upstream]]:
         stack.callback(learner.close)
         upstream = Upstream(learner)
         relay = HostRelay(router, RELAY, **relay_kw)
+        # Zenoh routes a put only once its subscriber's declaration has reached the publisher's
+        # side: wait for both hops (processes -> relay, relay -> learner) to be known
+        for session, key in (
+            (client, KEYS.relay_for(INC, 0)),
+            (client, KEYS.relay_obs(0)),
+            (router, KEYS.results_for(INC, RELAY)),
+        ):
+            probe = session.declare_publisher(key)
+            assert wait_for(lambda p=probe: p.matching_status.matching, WAIT_S), key
+            probe.undeclare()
         try:
             yield relay, client, upstream
         finally:
@@ -166,6 +176,9 @@ def test_observation_deltas_are_merged_into_one_per_interval() -> None:
         obs_sub = client.declare_subscriber(
             KEYS.obs_stats, lambda s: got.append(decode_obs_delta(s.payload.to_bytes(), 3))
         )
+        probe = relay.session.declare_publisher(KEYS.obs_stats)  # the route to it is known
+        assert wait_for(lambda: probe.matching_status.matching, WAIT_S)
+        probe.undeclare()
         for slot, x in enumerate(parts):
             stat = RunningStat(3)
             stat.push_batch(x)
