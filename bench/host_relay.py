@@ -99,6 +99,7 @@ def measure(a: argparse.Namespace, relay_ms: float) -> dict:
     import zenoh
 
     from dfd.protocol.keys import Keys
+    from dfd.protocol.records import decode_result_columns
     from dfd.protocol.zenoh_config import build_config
 
     tmp = Path(tempfile.mkdtemp(prefix="relaybench-"))
@@ -111,8 +112,6 @@ def measure(a: argparse.Namespace, relay_ms: float) -> dict:
 
     def on_results(sample: zenoh.Sample) -> None:
         t = time.monotonic()
-        from dfd.protocol.records import decode_result_columns
-
         cols = decode_result_columns(sample.payload.to_bytes())
         arrivals.append((t, len(cols), float(cols.reward_n[0])))
         delays.extend((t - cols.reward_n).tolist())
@@ -152,7 +151,6 @@ def measure(a: argparse.Namespace, relay_ms: float) -> dict:
     time.sleep(1.0 + a.warmup)
     c0, w0 = cpu_seconds(host.pid), time.monotonic()
     n0 = len(arrivals)
-    r0 = sum(r for _, r, _ in arrivals)
     time.sleep(a.seconds - a.warmup - 0.5)
     c1, w1 = cpu_seconds(host.pid), time.monotonic()
     window = arrivals[n0:]
@@ -179,7 +177,6 @@ def measure(a: argparse.Namespace, relay_ms: float) -> dict:
         "host_cpu_us_per_record": 1e6 * (c1 - c0) / max(1, records),
         "host_cpu": (c1 - c0) / span,
         "relay": counters,
-        "_r0": r0,
     }
 
 

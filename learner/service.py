@@ -386,16 +386,17 @@ class Learner:
             )
         return None if relay is None else _Relayed(relay, parsed.slots, parsed.counts)
 
+    def _relay_worker(self, relay: str, slot: int) -> str:
+        """The worker id of `relay`'s slot (protocol's relay_worker_id, made once a slot)."""
+        names = self._relay_names.setdefault(relay, {})
+        worker = names.get(slot)
+        if worker is None:
+            worker = names[slot] = relay_worker_id(relay, slot)
+        return worker
+
     def _relay_workers(self, sender: _Relayed) -> list[str]:
         """The worker ids of a relayed message's senders, in order."""
-        names = self._relay_names[sender.relay]
-        out = []
-        for slot in sender.slots:
-            worker = names.get(slot)
-            if worker is None:
-                worker = names[slot] = f"{sender.relay}.{slot}"
-            out.append(worker)
-        return out
+        return [self._relay_worker(sender.relay, slot) for slot in sender.slots]
 
     def _tally_relayed(self, sender: _Relayed, accepted_n: np.ndarray, stale_n: np.ndarray) -> None:
         """Add a relayed message's per-sender accepted results and staleness to its relay's
@@ -416,9 +417,8 @@ class Learner:
 
     def _fold_relay_tally(self) -> None:
         for relay, tally in self._relay_tally.items():
-            names = self._relay_names.get(relay, {})
             for slot in np.flatnonzero(tally[0]).tolist():
-                worker = names.get(slot) or f"{relay}.{slot}"
+                worker = self._relay_worker(relay, slot)
                 self._count_worker(worker, int(tally[0, slot]), int(tally[1, slot]))
             tally[:] = 0
 
